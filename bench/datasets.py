@@ -1,0 +1,131 @@
+"""Readers for the shared benchmark collections in `/work/shared/data` (see its README).
+
+The data is academic-use: it is read in place, never copied into the repository. Every bench takes the
+data folder as a parameter (default `../shared/data` next to the repository root) and, when the folder
+is absent, prints why and exits with status 0 ("skipped") so that a machine without the data still runs.
+
+Index conventions of the files (all returned 0-based here):
+- OFF faces are 0-based;
+- `.vts` correspondence files are 1-based (row k of A.vts matches row k of B.vts);
+- `.map` files (PFARM, camel) are 0-based, one line per vertex of the source shape.
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_DATA_DIR = REPO_ROOT.parent / "shared" / "data"
+
+
+class DataFileError(ValueError):
+    """A data file is malformed; the message names the file and the problem."""
+
+
+def read_off(path):
+    """Read a triangle mesh from an OFF file.
+
+    Polygons with more than 3 corners are split into triangle fans.
+
+    Returns
+    -------
+    vertices : (N, 3) float64
+    faces : (F, 3) int64, 0-based
+    """
+    path = Path(path)
+    # Comments may follow '#' anywhere; the header may be "OFF" alone or "OFF nv nf ne".
+    tokens = []
+    for line in path.read_text().splitlines():
+        tokens.extend(line.split("#", 1)[0].split())
+    if not tokens or tokens[0] != "OFF":
+        raise DataFileError(f"{path}: not an OFF file (missing OFF header)")
+    try:
+        n_vertices, n_faces = int(tokens[1]), int(tokens[2])
+        pos = 4
+        vertices = np.array(tokens[pos:pos + 3 * n_vertices], dtype=np.float64).reshape(n_vertices, 3)
+        pos += 3 * n_vertices
+        triangles = []
+        for _ in range(n_faces):
+            n_corners = int(tokens[pos])
+            corners = [int(t) for t in tokens[pos + 1:pos + 1 + n_corners]]
+            if len(corners) != n_corners or n_corners < 3:
+                raise DataFileError(f"{path}: truncated or degenerate face list")
+            triangles.extend((corners[0], corners[i], corners[i + 1]) for i in range(1, n_corners - 1))
+            pos += 1 + n_corners
+    except (IndexError, ValueError) as err:
+        if isinstance(err, DataFileError):
+            raise
+        raise DataFileError(f"{path}: malformed OFF body ({err})") from err
+    faces = np.array(triangles, dtype=np.int64).reshape(-1, 3)
+    if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
+        raise DataFileError(f"{path}: face index out of range [0, {n_vertices})")
+    return vertices, faces
+
+
+def _read_index_column(path, base):
+    path = Path(path)
+    try:
+        values = np.loadtxt(path, dtype=np.int64, ndmin=1)
+    except ValueError as err:
+        raise DataFileError(f"{path}: expected one integer per line ({err})") from err
+    if values.ndim != 1:
+        raise DataFileError(f"{path}: expected one integer per line, got {values.shape[1]} columns")
+    values = values - base
+    if values.size and values.min() < 0:
+        raise DataFileError(f"{path}: index below {base}, the file is not {base}-based")
+    return values
+
+
+def read_vts(path):
+    """Read a 1-based `.vts` correspondence file. Returns `(n_rows,) int64`, 0-based vertex ids."""
+    return _read_index_column(path, base=1)
+
+
+def read_map(path):
+    """Read a 0-based `.map` vertex map. Returns `(N_source,) int64`: the target vertex of each vertex."""
+    return _read_index_column(path, base=0)
+
+
+def skip_if_missing(folder, what):
+    """Exit with status 0 and a "skipped" message when `folder` does not exist."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        print(f"skipped: {what} not found at {folder} (pass --data-dir to point at the shared data)")
+        sys.exit(0)
+    return folder
+
+
+def faust_pairs(faust_dir, first=10, id_range=(80, 99)):
+    """The first `first` pairs of `test_pairs.txt` whose two shape ids lie in `id_range` (inclusive).
+
+    Returns a list of `(name_a, name_b)`, e.g. `("tr_reg_080", "tr_reg_085")`, in file order.
+    """
+    path = Path(faust_dir) / "test_pairs.txt"
+    lo, hi = id_range
+    pairs = []
+    for line in path.read_text().splitlines():
+        names = line.split()
+        if not names:
+            continue
+        if len(names) != 2:
+            raise DataFileError(f"{path}: expected two shape names per line, got {line!r}")
+        ids = [int(name.rsplit("_", 1)[-1]) for name in names]
+        if all(lo <= i <= hi for i in ids):
+            pairs.append((names[0], names[1]))
+        if len(pairs) == first:
+            break
+    return pairs
+
+
+def load_faust_shape(faust_dir, name):
+    """One shape of `faust_5k` (or `tosca_5k`): `(vertices (N,3), faces (F,3), truth_rows (5000,))`.
+
+    `truth_rows[k]` is the 0-based vertex of this shape on ground-truth row k; rows match across shapes.
+    """
+    faust_dir = Path(faust_dir)
+    vertices, faces = read_off(faust_dir / f"{name}.off")
+    truth_rows = read_vts(faust_dir / "corres" / f"{name}.vts")
+    if truth_rows.max() >= len(vertices):
+        raise DataFileError(f"{name}.vts: vertex id {truth_rows.max() + 1} beyond {len(vertices)} vertices")
+    return vertices, faces, truth_rows

@@ -1,0 +1,257 @@
+"""Bench: pairwise matching on FAUST (`faust_5k`), our pipeline against pyFM's with the same settings.
+
+For the first test pairs within tr_reg_080..099 of `test_pairs.txt`, both libraries run in the same process
+with the settings of the data README's figures: 100 WKS energies (every 5th kept), K = 35 fitted,
+weights descr 1 / lap 0.1 / dcomm 1 / orient 1, then ZoomOut 35 -> 100. Ours also runs at the paper's
+K = 60 (ZoomOut 60 -> 100). Both libraries are scored with `core.evaluate` (heat-method geodesics on B,
+divided by sqrt(area(B))) against the `.vts` truth, on the map A -> B: `x_ab[q]` = vertex of B matched to
+vertex q of A. A map is called flipped when it is closer to the left-right symmetric truth (`A.sym.vts`).
+
+Targets: our refined mean error <= pyFM's; our (initial map + ZoomOut) time <= 1/3 of pyFM's (fit + ZoomOut).
+Spectra are timed apart for both. Figures are printed, not asserted; the exit status is 0 either way.
+
+    .venv/bin/python bench/pairwise.py [--data-dir ../shared/data] [--pairs 10] [--json out.json]
+"""
+
+import argparse
+import importlib.metadata
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO_ROOT))
+
+from bench.datasets import DEFAULT_DATA_DIR, faust_pairs, load_faust_shape, read_vts, skip_if_missing  # noqa: E402
+from core import Settings, match_pair  # noqa: E402
+from core.evaluate import pointwise_geodesic_error  # noqa: E402
+from core.spectra import clear_cache  # noqa: E402
+
+# The data README's settings, shared by both libraries.
+FIT_K = 35
+PAPER_FIT_K = 60
+K_FINAL = 100
+WKS_ENERGIES = 100
+WKS_STEP = 5
+WEIGHTS = {"w_descr": 1.0, "w_lap": 0.1, "w_dcomm": 1.0, "w_orient": 1.0}
+TIME_RATIO_TARGET = 1.0 / 3.0
+
+
+def run_pyfm(shape_a, shape_b, zoomout_step):
+    """pyFM's usual pipeline on one pair; returns (initial_ab (N_a,), refined_ab (N_a,), timings dict).
+
+    pyFM's FunctionalMapping(mesh1, mesh2) fits FM_12 (functions on mesh1 -> mesh2) and its p2p_21 maps
+    mesh2 -> mesh1, so mesh1 = B and mesh2 = A give p2p_21 = x_ab.
+    """
+    from pyFM.functional import FunctionalMapping
+    from pyFM.mesh import TriMesh
+
+    (V_a, F_a), (V_b, F_b) = shape_a, shape_b
+    timings = {}
+    t = time.perf_counter()
+    mesh_b = TriMesh(V_b, F_b, area_normalize=True).process(k=K_FINAL)
+    mesh_a = TriMesh(V_a, F_a, area_normalize=True).process(k=K_FINAL)
+    timings["spectra"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    fmap = FunctionalMapping(mesh_b, mesh_a)
+    # k_descr = FIT_K: the WKS is built from the fitted eigenpairs, as ours (Settings.descriptor_k=None)
+    fmap.preprocess(n_descr=WKS_ENERGIES, descr_type="WKS", subsample_step=WKS_STEP, k_process=K_FINAL, k_descr=FIT_K)
+    timings["descriptors"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    fmap.fit(K=(FIT_K, FIT_K), **WEIGHTS)
+    initial_ab = fmap.get_p2p()
+    timings["initial"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    fm_zo = fmap.zoomout_refine(nit=(K_FINAL - FIT_K) // zoomout_step, step=zoomout_step)
+    refined_ab = fmap.get_p2p(FM=fm_zo)
+    timings["zoomout"] = time.perf_counter() - t
+    if fm_zo.shape != (K_FINAL, K_FINAL) or initial_ab.shape != (len(V_a),) or refined_ab.shape != (len(V_a),):
+        raise RuntimeError(f"pyFM returned unexpected shapes: FM {fm_zo.shape}, p2p {initial_ab.shape}")
+    return initial_ab, refined_ab, timings
+
+
+def run_ours(shape_a, shape_b, fit_k, zoomout_step, names):
+    """`core.match_pair` on one pair; returns (initial_ab (N_a,), refined_ab (N_a,), timings, warnings)."""
+    settings = Settings(
+        fit_k=fit_k, zoomout_k_final=K_FINAL, zoomout_step=zoomout_step,
+        descriptor="wks", descriptor_energies=WKS_ENERGIES, descriptor_step=WKS_STEP, **WEIGHTS,
+    )
+    res = match_pair(shape_a, shape_b, settings=settings, names=names)
+    return res.initial_ab, res.refined_ab, dict(res.timings), list(res.warnings)
+
+
+def score(shape_b, rows_a, sym_rows_a, truth_b, p2p_ab, method):
+    """(mean error against the truth, mean error against the symmetric truth), geodesic / sqrt(area(B)).
+
+    Row k of A.vts (and of A.sym.vts, the left-right mirror) matches row k of B.vts, so both scores solve
+    distances from the same sources on B and share the geodesic solver's cache.
+    """
+    V_b, F_b = shape_b
+    direct = pointwise_geodesic_error(V_b, F_b, p2p_ab[rows_a], truth_b, method=method)
+    mirrored = pointwise_geodesic_error(V_b, F_b, p2p_ab[sym_rows_a], truth_b, method=method)
+    return float(direct.mean()), float(mirrored.mean())
+
+
+def run_pair(faust_dir, name_a, name_b, zoomout_step, method):
+    """All runs and scores of one pair; returns its JSON record."""
+    V_a, F_a, rows_a = load_faust_shape(faust_dir, name_a)
+    V_b, F_b, truth_b = load_faust_shape(faust_dir, name_b)
+    sym_rows_a = read_vts(Path(faust_dir) / "corres" / f"{name_a}.sym.vts")
+    shape_a, shape_b = (V_a, F_a), (V_b, F_b)
+
+    runs = {}
+    initial, refined, timings = run_pyfm(shape_a, shape_b, zoomout_step)
+    runs["pyfm_k35"] = {"maps": (initial, refined), "timings": timings, "warnings": []}
+    # our spectra are cached by content: start each pair cold so that its spectra time is real
+    clear_cache()
+    for key, fit_k in (("ours_k35", FIT_K), ("ours_k60", PAPER_FIT_K)):
+        initial, refined, timings, warnings = run_ours(shape_a, shape_b, fit_k, zoomout_step, (name_a, name_b))
+        runs[key] = {"maps": (initial, refined), "timings": timings, "warnings": warnings}
+    # the K = 60 run reuses the spectra of the K = 35 run
+    runs["ours_k60"]["timings"]["spectra"] = runs["ours_k35"]["timings"]["spectra"]
+
+    t = time.perf_counter()
+    record = {"a": name_a, "b": name_b}
+    for key, run in runs.items():
+        (e_init, s_init), (e_ref, s_ref) = (
+            score(shape_b, rows_a, sym_rows_a, truth_b, p2p, method) for p2p in run["maps"]
+        )
+        record[key] = {
+            "initial": e_init, "refined": e_ref, "initial_sym": s_init, "refined_sym": s_ref,
+            "flipped": bool(s_ref < e_ref), "timings": run["timings"], "warnings": run["warnings"],
+        }
+    record["evaluate_seconds"] = time.perf_counter() - t
+    return record
+
+
+METHODS = (("pyfm_k35", "pyFM K=35"), ("ours_k35", "ours K=35"), ("ours_k60", "ours K=60"))
+
+
+def summarize(records):
+    """Means over pairs and the two targets."""
+    summary = {}
+    for key, _ in METHODS:
+        rows = [r[key] for r in records]
+        summary[key] = {
+            "initial": float(np.mean([r["initial"] for r in rows])),
+            "refined": float(np.mean([r["refined"] for r in rows])),
+            "flipped_pairs": [f"{rec['a']}->{rec['b']}" for rec, r in zip(records, rows, strict=True) if r["flipped"]],
+            "seconds_per_pair": {
+                stage: float(np.mean([r["timings"][stage] for r in rows]))
+                for stage in ("spectra", "descriptors", "initial", "zoomout")
+            },
+        }
+        summary[key]["seconds_per_pair"]["initial+zoomout"] = (
+            summary[key]["seconds_per_pair"]["initial"] + summary[key]["seconds_per_pair"]["zoomout"]
+        )
+    pyfm_time = summary["pyfm_k35"]["seconds_per_pair"]["initial+zoomout"]
+    targets = {}
+    for key in ("ours_k35", "ours_k60"):
+        ratio = summary[key]["seconds_per_pair"]["initial+zoomout"] / pyfm_time
+        targets[key] = {
+            "refined_error": summary[key]["refined"],
+            "pyfm_refined_error": summary["pyfm_k35"]["refined"],
+            "error_pass": bool(summary[key]["refined"] <= summary["pyfm_k35"]["refined"]),
+            "time_ratio": ratio,
+            "time_ratio_target": TIME_RATIO_TARGET,
+            "time_pass": bool(ratio <= TIME_RATIO_TARGET),
+        }
+    return summary, targets
+
+
+def print_report(records, summary, targets):
+    flag = {True: "*", False: " "}
+    verdict = {True: "PASS", False: "FAIL"}
+    print()
+    print("Mean geodesic error / sqrt(area(B)) of the map A -> B, initial and refined (* = flipped: closer to")
+    print("the left-right symmetric truth)")
+    header = f"{'pair':<24}" + "".join(f"{label:>22}" for _, label in METHODS)
+    print(header)
+    print(f"{'':<24}" + "".join(f"{'initial':>11}{'refined':>11}" for _ in METHODS))
+    for rec in records:
+        line = f"{rec['a'] + '->' + rec['b'][-3:]:<24}"
+        for key, _ in METHODS:
+            r = rec[key]
+            line += f"{r['initial']:>11.4f}{r['refined']:>10.4f}{flag[r['flipped']]}"
+        print(line)
+    print(f"{'mean':<24}" + "".join(
+        f"{summary[key]['initial']:>11.4f}{summary[key]['refined']:>10.4f} " for key, _ in METHODS))
+    print()
+    print("Seconds per pair (mean). ours: both directions A->B and B->A; pyFM: the direction A->B only.")
+    stages = ("spectra", "descriptors", "initial", "zoomout", "initial+zoomout")
+    print(f"{'':<12}" + "".join(f"{s:>17}" for s in stages))
+    for key, label in METHODS:
+        sec = summary[key]["seconds_per_pair"]
+        print(f"{label:<12}" + "".join(f"{sec[s]:>17.2f}" for s in stages))
+    print("(pyFM 'initial' = fit + its vertex map; the K=60 row reuses the K=35 run's spectra)")
+    print()
+    for key, label in METHODS:
+        print(f"flipped pairs, {label}: {', '.join(summary[key]['flipped_pairs']) or 'none'}")
+    print()
+    for key, label in (("ours_k35", "ours K=35 (same settings)"), ("ours_k60", "ours K=60 (paper)")):
+        t = targets[key]
+        print(f"target error, {label}: refined {t['refined_error']:.4f} <= pyFM {t['pyfm_refined_error']:.4f}"
+              f" : {verdict[t['error_pass']]}")
+        print(f"target time,  {label}: (initial + ZoomOut) / pyFM (fit + ZoomOut) = {t['time_ratio']:.3f}"
+              f" <= {TIME_RATIO_TARGET:.3f} : {verdict[t['time_pass']]}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, help="the shared data folder")
+    parser.add_argument("--pairs", type=int, default=10, help="number of test pairs within 080-099")
+    parser.add_argument("--zoomout-step", type=int, default=5,
+                        help="basis growth per ZoomOut iteration, for both libraries (must divide 65 and 40)")
+    parser.add_argument("--geodesic", choices=("heat", "graph"), default="heat",
+                        help="geodesic solver of core.evaluate (the data README's figures used graph distances)")
+    parser.add_argument("--json", type=Path, help="also write every figure to this JSON file")
+    args = parser.parse_args(argv)
+    if (K_FINAL - FIT_K) % args.zoomout_step or (K_FINAL - PAPER_FIT_K) % args.zoomout_step:
+        parser.error(f"--zoomout-step must divide {K_FINAL - FIT_K} and {K_FINAL - PAPER_FIT_K}")
+
+    faust_dir = skip_if_missing(args.data_dir / "faust_5k", "the FAUST 5k collection")
+    try:
+        pyfm_version = importlib.metadata.version("pyfmaps")
+    except importlib.metadata.PackageNotFoundError:
+        print("skipped: pyFM (pip package pyfmaps) is not installed; it is the reference of this bench")
+        return 0
+
+    pairs = faust_pairs(faust_dir, first=args.pairs)
+    print(f"faust_5k: {len(pairs)} pairs; pyFM (pyfmaps) {pyfm_version}; "
+          f"ZoomOut step {args.zoomout_step}; geodesics: {args.geodesic}; {os.cpu_count()} CPUs")
+    t_start = time.perf_counter()
+    records = []
+    for name_a, name_b in pairs:
+        rec = run_pair(faust_dir, name_a, name_b, args.zoomout_step, args.geodesic)
+        records.append(rec)
+        print(f"{name_a} -> {name_b}: " + "  ".join(
+            f"{label} {rec[key]['initial']:.4f}/{rec[key]['refined']:.4f}" for key, label in METHODS), flush=True)
+    summary, targets = summarize(records)
+    print_report(records, summary, targets)
+    wall = time.perf_counter() - t_start
+    print(f"\ntotal wall time {wall:.0f} s")
+    if args.json:
+        out = {
+            "settings": {
+                "fit_k": FIT_K, "paper_fit_k": PAPER_FIT_K, "k_final": K_FINAL, "zoomout_step": args.zoomout_step,
+                "wks_energies": WKS_ENERGIES, "wks_step": WKS_STEP, **WEIGHTS, "geodesic": args.geodesic,
+                "error": "geodesic on B / sqrt(area(B)), rows of A.vts -> B.vts",
+            },
+            "environment": {"pyfmaps": pyfm_version, "numpy": np.__version__,
+                            "cpu_count": os.cpu_count()},
+            "pairs": records, "summary": summary, "targets": targets, "wall_seconds": wall,
+        }
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,198 @@
+"""Pairwise matching of two full shapes: spectra -> descriptors -> fitted functional map -> refinement.
+
+``match_pair`` is the public entry point; its maps follow the API's direction rule: ``x_ab[q]`` is
+the vertex of b matched to vertex q of a.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .descriptors import hks, normalize_l2, wks
+from .fmap import FitWeights, fit_functional_map, shape_operators
+from .maps import p2p_from_fm
+from .mesh import MeshError, MeshReport, inspect_mesh, require_clean, validate_mesh
+from .sampling import farthest_point_sampling
+from .settings import Settings
+from .spectra import Spectrum, compute_spectrum
+from .zoomout import bijective_zoomout, zoomout
+
+
+@dataclass
+class PairMaps:
+    """Vertex maps between shapes a and b (int arrays; ``x_ab[q]`` = vertex of b matched to vertex q of a).
+
+    initial_ab (N_a,), initial_ba (N_b,): from the fitted functional map;
+    refined_ab (N_a,), refined_ba (N_b,): after refinement;
+    fm_ab (k_b, k_a): the fitted functional map a -> b (functions on a to functions on b);
+    reports: what inspect_mesh found on a and b; timings: seconds per stage; warnings: messages.
+    """
+
+    initial_ab: np.ndarray
+    initial_ba: np.ndarray
+    refined_ab: np.ndarray
+    refined_ba: np.ndarray
+    fm_ab: np.ndarray
+    reports: tuple[MeshReport, MeshReport]
+    timings: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def shape_descriptors(spec: Spectrum, settings: Settings, landmarks: np.ndarray | None = None) -> np.ndarray:
+    """Descriptors (N, p) of one unit-area shape, L2(A)-normalised, every ``descriptor_step``-th column kept.
+
+    landmarks : optional (l,) vertex ids; each adds WKS-weighted landmark functions (dossier §3.1).
+    """
+    k = settings.descriptor_k or settings.fit_k
+    evals, evecs = spec.evals[:k], spec.evecs[:, :k]
+    signature = wks if settings.descriptor == "wks" else hks
+    descr = signature(evals, evecs, settings.descriptor_energies)[:, :: settings.descriptor_step]
+    if landmarks is not None and len(landmarks):
+        descr = np.hstack([descr, landmark_descriptors(evals, evecs, landmarks, settings)])
+    return normalize_l2(descr, spec.mass)
+
+
+def landmark_descriptors(evals: np.ndarray, evecs: np.ndarray, landmarks: np.ndarray, settings: Settings) -> np.ndarray:
+    """(N, l * e) functions sum_k g_e(lam_k) phi_k(l) phi_k(x): a band-limited bump around each landmark l."""
+    keep = evals > 1e-5
+    log_lam = np.log(evals[keep])
+    n_bands = max(1, settings.descriptor_energies // (5 * settings.descriptor_step))
+    sigma = 7.0 * (log_lam[-1] - log_lam[0]) / settings.descriptor_energies
+    centres = np.linspace(log_lam[0] + 2 * sigma, log_lam[-1] - 2 * sigma, n_bands)
+    gains = np.exp(-np.square(centres[:, None] - log_lam[None, :]) / (2 * sigma**2))  # (bands, k)
+    phi = evecs[:, keep]
+    # (N, k) * (bands, k) * (l, k) -> (N, l, bands)
+    out = np.einsum("nk,bk,lk->nlb", phi, gains, phi[landmarks], optimize=True)
+    return out.reshape(len(phi), -1)
+
+
+def _check_landmarks(landmarks, n_a: int, n_b: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    if landmarks is None:
+        return None, None
+    lm = np.asarray(landmarks)
+    if lm.ndim != 2 or lm.shape[1] != 2 or not np.issubdtype(lm.dtype, np.integer):
+        raise ValueError(f"landmarks must be an (l, 2) integer array of (vertex on a, vertex on b), got {lm.shape}")
+    if (lm[:, 0] < 0).any() or (lm[:, 0] >= n_a).any() or (lm[:, 1] < 0).any() or (lm[:, 1] >= n_b).any():
+        raise ValueError(f"landmarks index vertices outside shape a ({n_a}) or shape b ({n_b})")
+    return lm[:, 0], lm[:, 1]
+
+
+def _prepare(shape, name: str, settings: Settings) -> tuple[np.ndarray, np.ndarray, MeshReport, Spectrum]:
+    try:
+        vertices, faces = shape
+    except (TypeError, ValueError) as exc:
+        raise MeshError(f"{name}: expected a (vertices, faces) pair") from exc
+    V, F = validate_mesh(vertices, faces, name)
+    report = inspect_mesh(V, F, name)
+    require_clean(report)
+    if settings.n_eigs >= len(V):
+        raise MeshError(f"{name}: {len(V)} vertices is too few for {settings.n_eigs} eigenpairs")
+    spec = compute_spectrum(
+        V, F, settings.n_eigs, laplacian_kind=settings.laplacian, sigma=settings.eigsh_sigma, name=name
+    )
+    return V, F, report, spec
+
+
+def match_pair(a, b, *, settings: Settings | None = None, landmarks=None, names=("a", "b")) -> PairMaps:
+    """Dense vertex maps in both directions between two full shapes.
+
+    a, b : (vertices (N, 3) float, faces (F, 3) int) in the user's units.
+    landmarks : optional (l, 2) int array of corresponding vertex pairs (vertex on a, vertex on b).
+    Returns PairMaps with initial_ab (N_a,), initial_ba (N_b,), refined_ab (N_a,), refined_ba (N_b,).
+    """
+    settings = settings or Settings()
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    Va, Fa, rep_a, spec_a = _prepare(a, names[0], settings)
+    Vb, Fb, rep_b, spec_b = _prepare(b, names[1], settings)
+    lm_a, lm_b = _check_landmarks(landmarks, len(Va), len(Vb))
+    timings["spectra"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    k = settings.fit_k
+    descr_a = shape_descriptors(spec_a, settings, lm_a)
+    descr_b = shape_descriptors(spec_b, settings, lm_b)
+    timings["descriptors"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    orient = settings.w_orient > 0
+    ops_a = shape_operators(Va, Fa, spec_a.evals[:k], spec_a.evecs[:, :k], spec_a.mass, descr_a, orientation=orient)
+    ops_b = shape_operators(Vb, Fb, spec_b.evals[:k], spec_b.evecs[:, :k], spec_b.mass, descr_b, orientation=orient)
+    weights = FitWeights(settings.w_descr, settings.w_lap, settings.w_dcomm, settings.w_orient)
+    # both constants are positive (sign convention) and of norm 1 on unit-area shapes
+    fm_ab = fit_functional_map(ops_a, ops_b, weights, first_coefficient=1.0, lap_mask=settings.lap_mask)
+    fm_ba = fm_ab.T  # near-isometric pairs: the inverse of an orthogonal map is its transpose
+    initial_ba = p2p_from_fm(fm_ab, spec_a.evecs, spec_b.evecs)
+    initial_ab = p2p_from_fm(fm_ba, spec_b.evecs, spec_a.evecs)
+    timings["initial"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    refined_ab, refined_ba = refine_pair(initial_ab, initial_ba, fm_ab, Va, Vb, spec_a, spec_b, settings)
+    timings["zoomout"] = time.perf_counter() - t
+    return PairMaps(
+        initial_ab=initial_ab,
+        initial_ba=initial_ba,
+        refined_ab=refined_ab,
+        refined_ba=refined_ba,
+        fm_ab=fm_ab,
+        reports=(rep_a, rep_b),
+        timings=timings,
+        warnings=rep_a.warnings + rep_b.warnings,
+    )
+
+
+def refine_pair(
+    p2p_ab: np.ndarray,
+    p2p_ba: np.ndarray,
+    fm_ab: np.ndarray,
+    vertices_a: np.ndarray,
+    vertices_b: np.ndarray,
+    spec_a: Spectrum,
+    spec_b: Spectrum,
+    settings: Settings,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Refined (p2p_ab (N_a,), p2p_ba (N_b,)) by ZoomOut in each direction or by Bijective ZoomOut."""
+    k_final = settings.zoomout_k_final
+    samples_a = samples_b = None
+    if settings.zoomout_samples:
+        samples_a = farthest_point_sampling(vertices_a, settings.zoomout_samples, seed=settings.seed)
+        samples_b = farthest_point_sampling(vertices_b, settings.zoomout_samples, seed=settings.seed)
+    if settings.refine == "bijective":
+        return bijective_zoomout(
+            p2p_ab,
+            p2p_ba,
+            spec_a.evecs,
+            spec_b.evecs,
+            spec_a.mass,
+            spec_b.mass,
+            k_init=fm_ab.shape[0],
+            k_final=k_final,
+            step=settings.zoomout_step,
+            samples_1=samples_a,
+            samples_2=samples_b,
+        )
+    step = settings.zoomout_step
+    _, refined_ba = zoomout(
+        fm_ab,
+        spec_a.evecs,
+        spec_b.evecs,
+        spec_b.mass,
+        k_final=k_final,
+        step=step,
+        samples_1=samples_a,
+        samples_2=samples_b,
+    )
+    _, refined_ab = zoomout(
+        fm_ab.T,
+        spec_b.evecs,
+        spec_a.evecs,
+        spec_a.mass,
+        k_final=k_final,
+        step=step,
+        samples_1=samples_b,
+        samples_2=samples_a,
+    )
+    return refined_ab, refined_ba

@@ -1,0 +1,81 @@
+"""Every parameter of the chain, with the seed paper's defaults (dossier §18) unless noted."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Parameters of the correspondence chain. All spectral quantities refer to unit-area shapes.
+
+    Spectra
+      laplacian: "mesh" (robust intrinsic-Delaunay Laplacian, default) or "point_cloud" (the paper's choice).
+      eigsh_sigma: shift of shift-invert, slightly negative because L is singular.
+    Descriptors (full shapes)
+      descriptor: "wks" (paper) or "hks".
+      descriptor_energies: number of WKS energies (HKS times) computed (paper: 100).
+      descriptor_step: keep every n-th descriptor column (paper: 5, i.e. 20 descriptors).
+      descriptor_k: eigenpairs the descriptors are built from (None: the fitted size ``fit_k``).
+    Initial functional map (full shapes)
+      fit_k: size of the fitted functional map (paper: 60).
+      w_descr, w_lap, w_dcomm, w_orient: weights of descriptor preservation, Laplacian commutativity,
+        descriptor commutativity and orientation preservation (paper: 1, 0.1, 1, 1). The orientation
+        weight is relative: it is rescaled to the other terms' energy at the identity.
+    Refinement
+      refine: "zoomout" (each direction on its own, dossier §8) or "bijective" (dossier §9).
+      zoomout_k_final: final basis size (ZoomOut's usual 100).
+      zoomout_step: growth of the basis per iteration.
+      zoomout_samples: vertices (farthest-point samples) the iterations run on; 0 = all vertices.
+        The final vertex map is always dense.
+    Reproducibility
+      seed: seeds every random choice (sampling start, inversion fill).
+    """
+
+    laplacian: str = "mesh"
+    eigsh_sigma: float = -1e-3
+    descriptor: str = "wks"
+    descriptor_energies: int = 100
+    descriptor_step: int = 5
+    descriptor_k: int | None = None
+    fit_k: int = 60
+    w_descr: float = 1.0
+    w_lap: float = 0.1
+    w_dcomm: float = 1.0
+    w_orient: float = 1.0
+    lap_mask: str = "resolvent"
+    refine: str = "zoomout"
+    zoomout_k_final: int = 100
+    zoomout_step: int = 1
+    zoomout_samples: int = 0
+    seed: int = 0
+
+    def __post_init__(self):
+        choices = {
+            "laplacian": ("mesh", "point_cloud"),
+            "descriptor": ("wks", "hks"),
+            "refine": ("zoomout", "bijective"),
+            "lap_mask": ("resolvent", "standard"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"Settings.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("fit_k", "zoomout_k_final", "zoomout_step", "descriptor_energies", "descriptor_step"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"Settings.{name} must be >= 1, got {getattr(self, name)}")
+        if self.zoomout_k_final < self.fit_k:
+            raise ValueError(f"Settings.zoomout_k_final ({self.zoomout_k_final}) must be >= fit_k ({self.fit_k})")
+        if self.zoomout_samples < 0:
+            raise ValueError(f"Settings.zoomout_samples must be >= 0, got {self.zoomout_samples}")
+
+    @property
+    def n_eigs(self) -> int:
+        """Eigenpairs each shape needs."""
+        return max(self.fit_k, self.zoomout_k_final, self.descriptor_k or 0)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]

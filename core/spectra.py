@@ -1,0 +1,162 @@
+"""Laplacian eigenpairs (dossier §2): robust-laplacian operator, lumped mass, shift-invert eigsh.
+
+Shapes are rescaled to unit area before the solve, so eigenvalues, descriptors and every later
+threshold are unit-free; ``Spectrum.scale`` (sqrt of the original area) converts back.
+Results are cached by content, so a repeated request for the same geometry costs nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import robust_laplacian
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from .mesh import MeshError, validate_mesh
+
+LAPLACIANS = ("mesh", "point_cloud")
+
+
+@dataclass(frozen=True)
+class Spectrum:
+    """Eigenpairs of ``L phi = lam A phi`` on the unit-area copy of a shape.
+
+    evals     : (K,) ascending, evals[0] = 0
+    evecs     : (N, K) A-orthonormal: evecs.T @ (mass[:, None] * evecs) = I
+    mass      : (N,) lumped vertex areas of the unit-area shape (they sum to 1)
+    stiffness : (N, N) sparse PSD weak Laplacian of the unit-area shape
+    scale     : sqrt(area) of the input: unit-area lengths times scale = user units
+    """
+
+    evals: np.ndarray
+    evecs: np.ndarray
+    mass: np.ndarray
+    stiffness: sp.csr_matrix
+    scale: float
+    laplacian: str
+
+    @property
+    def n_vertices(self) -> int:
+        return self.evecs.shape[0]
+
+    @property
+    def k(self) -> int:
+        return len(self.evals)
+
+    def truncated(self, k: int) -> Spectrum:
+        """The first k eigenpairs (k <= self.k)."""
+        if k > self.k:
+            raise ValueError(f"asked for {k} eigenpairs, only {self.k} computed")
+        return Spectrum(self.evals[:k], self.evecs[:, :k], self.mass, self.stiffness, self.scale, self.laplacian)
+
+    def project(self, f: np.ndarray) -> np.ndarray:
+        """Coefficients ``Phi^T A f`` of functions f (N,) or (N, p): (K,) or (K, p)."""
+        if f.ndim == 1:
+            return self.evecs.T @ (self.mass * f)
+        return self.evecs.T @ (self.mass[:, None] * f)
+
+
+def laplacian(vertices: np.ndarray, faces: np.ndarray | None, kind: str = "mesh") -> tuple[sp.csr_matrix, np.ndarray]:
+    """Robust weak Laplacian L (N, N) PSD and lumped mass (N,) of a mesh or of its vertices as a point cloud."""
+    if kind == "mesh":
+        L, M = robust_laplacian.mesh_laplacian(np.ascontiguousarray(vertices), np.ascontiguousarray(faces))
+    elif kind == "point_cloud":
+        L, M = robust_laplacian.point_cloud_laplacian(np.ascontiguousarray(vertices))
+    else:
+        raise ValueError(f"laplacian must be one of {LAPLACIANS}, got {kind!r}")
+    return sp.csr_matrix(L), np.asarray(M.diagonal(), dtype=np.float64)
+
+
+def _fix_signs(evecs: np.ndarray) -> np.ndarray:
+    """Deterministic sign: the entry of largest magnitude of each column is positive (reproducibility only)."""
+    idx = np.argmax(np.abs(evecs), axis=0)
+    signs = np.sign(evecs[idx, np.arange(evecs.shape[1])])
+    signs[signs == 0] = 1
+    return evecs * signs
+
+
+def _solve_eigs(L: sp.csr_matrix, mass: np.ndarray, k: int, sigma: float, name: str) -> tuple[np.ndarray, np.ndarray]:
+    A = sp.diags(mass)
+    last_error: Exception | None = None
+    for s in (sigma, 10 * sigma, 0.1 * sigma):
+        try:
+            # A symmetric ordering keeps the LU fill low on surface meshes (MMD on A^T+A)
+            lu = sla.splu(sp.csc_matrix(L - s * A), permc_spec="MMD_AT_PLUS_A")
+            op = sla.LinearOperator(L.shape, matvec=lu.solve, dtype=np.float64)
+            evals, evecs = sla.eigsh(L, k=k, M=A, sigma=s, which="LM", OPinv=op, tol=1e-10)
+            return evals, evecs
+        except (RuntimeError, sla.ArpackError) as exc:
+            last_error = exc
+    warnings.warn(f"{name}: shift-invert eigsh failed ({last_error}); falling back to LOBPCG", stacklevel=3)
+    rng = np.random.default_rng(0)
+    x0 = rng.standard_normal((L.shape[0], k))
+    evals, evecs = sla.lobpcg(L, x0, B=A, largest=False, tol=1e-8, maxiter=2000)
+    return evals, evecs
+
+
+_CACHE: OrderedDict[str, Spectrum] = OrderedDict()
+_CACHE_SIZE = 32
+_VERSION = "spectra-1"
+
+
+def _key(vertices: np.ndarray, faces: np.ndarray | None, kind: str, sigma: float) -> str:
+    h = hashlib.sha1(_VERSION.encode())
+    h.update(np.ascontiguousarray(vertices).tobytes())
+    if faces is not None and kind == "mesh":
+        h.update(np.ascontiguousarray(faces).tobytes())
+    h.update(f"{kind}|{sigma!r}".encode())
+    return h.hexdigest()
+
+
+def compute_spectrum(
+    vertices,
+    faces,
+    k: int,
+    *,
+    laplacian_kind: str = "mesh",
+    sigma: float = -1e-3,
+    name: str = "shape",
+    cache: bool = True,
+) -> Spectrum:
+    """K smallest eigenpairs of the robust Laplacian of the unit-area copy of a mesh.
+
+    vertices : (N, 3), faces : (F, 3); k : number of eigenpairs (k < N).
+    sigma is the shift of shift-invert in unit-area units (slightly negative: L is singular).
+    A cached spectrum with at least k pairs for the same geometry and operator is returned truncated.
+    """
+    V, F = validate_mesh(vertices, faces, name)
+    if not 1 <= k < len(V):
+        raise MeshError(f"{name}: cannot compute {k} eigenpairs on a mesh of {len(V)} vertices (need k < N)")
+    key = _key(V, F, laplacian_kind, sigma)
+    hit = _CACHE.get(key) if cache else None
+    if hit is not None and hit.k >= k:
+        _CACHE.move_to_end(key)
+        return hit.truncated(k)
+    L, mass = laplacian(V, F, laplacian_kind)
+    area = float(mass.sum())
+    if not area > 0 or not np.all(mass > 0):
+        raise MeshError(f"{name}: {int(np.sum(mass <= 0))} vertices have zero area (unreferenced or degenerate)")
+    # scaling lengths by 1/sqrt(area): L is scale-invariant in 2D, mass scales by 1/area
+    mass = mass / area
+    evals, evecs = _solve_eigs(L, mass, k, sigma, name)
+    order = np.argsort(evals)
+    evals = np.clip(evals[order], 0.0, None)
+    evals[0] = 0.0
+    evecs = _fix_signs(evecs[:, order])
+    spec = Spectrum(evals, np.ascontiguousarray(evecs), mass, L, float(np.sqrt(area)), laplacian_kind)
+    if cache:
+        _CACHE[key] = spec
+        _CACHE.move_to_end(key)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return spec
+
+
+def clear_cache() -> None:
+    """Forget every cached spectrum."""
+    _CACHE.clear()

@@ -1,0 +1,125 @@
+"""Spectral upsampling refinement: ZoomOut (dossier §8) and the Bijective ZoomOut iteration (§9).
+
+Both alternate a vertex map recovered by nearest neighbours with a functional map one size larger.
+Iterations may run on vertex subsamples (ZoomOut §4.2.3); the last vertex map is always dense.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .maps import fm_from_p2p, p2p_from_fm
+from .nn import nearest_neighbors
+
+
+def _sizes(k_start: int, k_final: int, step: int) -> list[int]:
+    if step < 1:
+        raise ValueError(f"ZoomOut step must be >= 1, got {step}")
+    return list(range(k_start, k_final, step)) + [k_final] if k_start < k_final else [k_start]
+
+
+def zoomout(
+    fm_12: np.ndarray,
+    evecs_1: np.ndarray,
+    evecs_2: np.ndarray,
+    mass_2: np.ndarray,
+    *,
+    k_final: int,
+    step: int = 1,
+    samples_1: np.ndarray | None = None,
+    samples_2: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Refine a square functional map 1 -> 2 from size k to k_final.
+
+    fm_12 : (k, k); evecs_1 : (n1, >=k_final); evecs_2 : (n2, >=k_final); mass_2 : (n2,).
+    samples_1, samples_2 : optional vertex subsets (s1,), (s2,) on which the iterations run.
+    Returns (fm_12 (k_final, k_final), p2p_21 (n2,) values on shape 1), the dense map of the final fm_12.
+    """
+    k2, k1 = fm_12.shape
+    if k1 != k2:
+        raise ValueError(f"zoomout expects a square functional map, got {fm_12.shape}")
+    if evecs_1.shape[1] < k_final or evecs_2.shape[1] < k_final:
+        raise ValueError(
+            f"zoomout to {k_final} needs that many eigenvectors, got {evecs_1.shape[1]}, {evecs_2.shape[1]}"
+        )
+    sub = samples_1 is not None and samples_2 is not None
+    e1 = evecs_1[samples_1] if sub else evecs_1
+    e2 = evecs_2[samples_2] if sub else evecs_2
+    sizes = _sizes(k1, k_final, step)
+    for k_next in sizes[1:]:
+        p2p_21 = p2p_from_fm(fm_12, e1, e2)
+        fm_12 = fm_from_p2p(p2p_21, e1[:, :k_next], e2[:, :k_next], None if sub else mass_2)
+    return fm_12, p2p_from_fm(fm_12, evecs_1, evecs_2)
+
+
+def bijective_step(
+    p2p_12: np.ndarray,
+    p2p_21: np.ndarray,
+    evecs_1: np.ndarray,
+    evecs_2: np.ndarray,
+    mass_1: np.ndarray | None,
+    mass_2: np.ndarray | None,
+    *,
+    w_bij: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One Bijective ZoomOut iteration at the sizes of the given bases (dossier §9).
+
+    p2p_12 : (n1,) values on 2; p2p_21 : (n2,) values on 1; evecs_1 : (n1, k1); evecs_2 : (n2, k2);
+    masses (n1,), (n2,) or None for subsampled rows (Euclidean least squares).
+    Returns (p2p_12, p2p_21, fm_12 (k2, k1), fm_21 (k1, k2)): the maps of this iteration's functional maps,
+    each vertex map from one nearest-neighbour query in the concatenated embedding
+    [usual ZoomOut term, bijectivity term]; ``w_bij`` weights the second block.
+    """
+    fm_12 = fm_from_p2p(p2p_21, evecs_1, evecs_2, mass_2)
+    fm_21 = fm_from_p2p(p2p_12, evecs_2, evecs_1, mass_1)
+    new_12, new_21 = bijective_vertex_maps(fm_12, fm_21, evecs_1, evecs_2, w_bij)
+    return new_12, new_21, fm_12, fm_21
+
+
+def bijective_zoomout(
+    p2p_12: np.ndarray,
+    p2p_21: np.ndarray,
+    evecs_1: np.ndarray,
+    evecs_2: np.ndarray,
+    mass_1: np.ndarray,
+    mass_2: np.ndarray,
+    *,
+    k_init: int,
+    k_final: int,
+    step: int = 1,
+    samples_1: np.ndarray | None = None,
+    samples_2: np.ndarray | None = None,
+    w_bij: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bijective ZoomOut on square sizes k_init, k_init + step, ..., k_final.
+
+    p2p_12 : (n1,), p2p_21 : (n2,) initial vertex maps; evecs (n, >=k_final); masses (n,).
+    Returns refined dense (p2p_12 (n1,), p2p_21 (n2,)).
+    """
+    sub = samples_1 is not None and samples_2 is not None
+    if sub:
+        # restrict the maps to the samples: each image moves to its spectrally nearest sample
+        s12 = nearest_neighbors(evecs_2[samples_2, :k_init], evecs_2[p2p_12[samples_1], :k_init])
+        s21 = nearest_neighbors(evecs_1[samples_1, :k_init], evecs_1[p2p_21[samples_2], :k_init])
+        e1, e2, m1, m2 = evecs_1[samples_1], evecs_2[samples_2], None, None
+    else:
+        s12, s21, e1, e2, m1, m2 = p2p_12, p2p_21, evecs_1, evecs_2, mass_1, mass_2
+    for k in _sizes(k_init, k_final, step):
+        s12, s21, fm_12, fm_21 = bijective_step(s12, s21, e1[:, :k], e2[:, :k], m1, m2, w_bij=w_bij)
+    if not sub:
+        return s12, s21
+    # final dense pass from the last functional maps built on the samples
+    fm_12 = fm_from_p2p(s21, e1[:, :k_final], e2[:, :k_final], None)
+    fm_21 = fm_from_p2p(s12, e2[:, :k_final], e1[:, :k_final], None)
+    return bijective_vertex_maps(fm_12, fm_21, evecs_1[:, :k_final], evecs_2[:, :k_final], w_bij)
+
+
+def bijective_vertex_maps(
+    fm_12: np.ndarray, fm_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, w_bij: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex maps (p2p_12 (n1,), p2p_21 (n2,)) of fm_12 (k2, k1) and fm_21 (k1, k2), each from one query in
+    the embedding [usual ZoomOut term, bijectivity term]; evecs_1 (n1, k1), evecs_2 (n2, k2)."""
+    w = np.sqrt(w_bij)
+    p2p_21 = nearest_neighbors(np.hstack([evecs_1 @ fm_12.T, w * (evecs_1 @ fm_21)]), np.hstack([evecs_2, w * evecs_2]))
+    p2p_12 = nearest_neighbors(np.hstack([evecs_2 @ fm_21.T, w * (evecs_2 @ fm_12)]), np.hstack([evecs_1, w * evecs_1]))
+    return p2p_12, p2p_21
