@@ -5,7 +5,9 @@ with the settings of the data README's figures: 100 WKS energies (every 5th kept
 weights descr 1 / lap 0.1 / dcomm 1 / orient 1, then ZoomOut 35 -> 100. Ours also runs at the paper's
 K = 60 (ZoomOut 60 -> 100). Both libraries are scored with `core.evaluate` (heat-method geodesics on B,
 divided by sqrt(area(B))) against the `.vts` truth, on the map A -> B: `x_ab[q]` = vertex of B matched to
-vertex q of A. A map is called flipped when it is closer to the left-right symmetric truth (`A.sym.vts`).
+vertex q of A. A truth row is mirrored when the map sends it more than 0.1 sqrt(area) away, closer to the
+left-right mirror of its true image (`A.sym.vts`) than to it; a refined map with over 2 % of mirrored rows
+is called flipped (a whole or partial left-right swap, e.g. of the feet).
 
 Targets: our refined mean error <= pyFM's; our (initial map + ZoomOut) time <= 1/3 of pyFM's (fit + ZoomOut).
 Spectra are timed apart for both. Figures are printed, not asserted; the exit status is 0 either way.
@@ -39,6 +41,8 @@ WKS_ENERGIES = 100
 WKS_STEP = 5
 WEIGHTS = {"w_descr": 1.0, "w_lap": 0.1, "w_dcomm": 1.0, "w_orient": 1.0}
 TIME_RATIO_TARGET = 1.0 / 3.0
+MIRROR_MIN_ERROR = 0.1  # a row this far off (in sqrt(area)) and nearer the mirror truth is mirrored
+FLIP_FRACTION = 0.02  # a refined map with more mirrored rows than this is flipped
 
 
 def run_pyfm(shape_a, shape_b, zoomout_step):
@@ -88,15 +92,16 @@ def run_ours(shape_a, shape_b, fit_k, zoomout_step, names):
 
 
 def score(shape_b, rows_a, sym_rows_a, truth_b, p2p_ab, method):
-    """(mean error against the truth, mean error against the symmetric truth), geodesic / sqrt(area(B)).
+    """(mean error, fraction of mirrored rows) of the map p2p_ab (N_a,), errors in geodesic / sqrt(area(B)).
 
-    Row k of A.vts (and of A.sym.vts, the left-right mirror) matches row k of B.vts, so both scores solve
-    distances from the same sources on B and share the geodesic solver's cache.
+    Row k of A.sym.vts is the left-right mirror of row k of A.vts, so a map that swaps sides sends it near
+    row k of B.vts. Both scores solve distances from the same sources on B (the truth side) and share the
+    geodesic solver's cache.
     """
     V_b, F_b = shape_b
     direct = pointwise_geodesic_error(V_b, F_b, p2p_ab[rows_a], truth_b, method=method)
     mirrored = pointwise_geodesic_error(V_b, F_b, p2p_ab[sym_rows_a], truth_b, method=method)
-    return float(direct.mean()), float(mirrored.mean())
+    return float(direct.mean()), float(np.mean((direct > MIRROR_MIN_ERROR) & (mirrored < direct)))
 
 
 def run_pair(faust_dir, name_a, name_b, zoomout_step, method):
@@ -120,12 +125,12 @@ def run_pair(faust_dir, name_a, name_b, zoomout_step, method):
     t = time.perf_counter()
     record = {"a": name_a, "b": name_b}
     for key, run in runs.items():
-        (e_init, s_init), (e_ref, s_ref) = (
+        (e_init, m_init), (e_ref, m_ref) = (
             score(shape_b, rows_a, sym_rows_a, truth_b, p2p, method) for p2p in run["maps"]
         )
         record[key] = {
-            "initial": e_init, "refined": e_ref, "initial_sym": s_init, "refined_sym": s_ref,
-            "flipped": bool(s_ref < e_ref), "timings": run["timings"], "warnings": run["warnings"],
+            "initial": e_init, "refined": e_ref, "initial_mirrored": m_init, "refined_mirrored": m_ref,
+            "flipped": bool(m_ref > FLIP_FRACTION), "timings": run["timings"], "warnings": run["warnings"],
         }
     record["evaluate_seconds"] = time.perf_counter() - t
     return record
@@ -170,8 +175,8 @@ def print_report(records, summary, targets):
     flag = {True: "*", False: " "}
     verdict = {True: "PASS", False: "FAIL"}
     print()
-    print("Mean geodesic error / sqrt(area(B)) of the map A -> B, initial and refined (* = flipped: closer to")
-    print("the left-right symmetric truth)")
+    print("Mean geodesic error / sqrt(area(B)) of the map A -> B, initial and refined")
+    print(f"(* = flipped: over {FLIP_FRACTION:.0%} of the truth rows of the refined map mirrored left-right)")
     header = f"{'pair':<24}" + "".join(f"{label:>22}" for _, label in METHODS)
     print(header)
     print(f"{'':<24}" + "".join(f"{'initial':>11}{'refined':>11}" for _ in METHODS))
@@ -193,7 +198,9 @@ def print_report(records, summary, targets):
     print("(pyFM 'initial' = fit + its vertex map; the K=60 row reuses the K=35 run's spectra)")
     print()
     for key, label in METHODS:
-        print(f"flipped pairs, {label}: {', '.join(summary[key]['flipped_pairs']) or 'none'}")
+        flipped = [f"{rec['a']}->{rec['b'][-3:]} ({rec[key]['refined']:.4f}, {rec[key]['refined_mirrored']:.1%}"
+                   " mirrored)" for rec in records if rec[key]["flipped"]]
+        print(f"flipped pairs, {label}: {', '.join(flipped) or 'none'}")
     print()
     for key, label in (("ours_k35", "ours K=35 (same settings)"), ("ours_k60", "ours K=60 (paper)")):
         t = targets[key]

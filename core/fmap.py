@@ -101,7 +101,8 @@ def shape_operators(
 ) -> ShapeOperators:
     """Reduced operators of one shape for :func:`fit_functional_map`.
 
-    vertices (N, 3) in any units, faces (F, 3), evals (k,), evecs (N, k), mass (N,), descr (N, p) L2(A)-normalised descriptors.
+    vertices (N, 3) in any units, faces (F, 3), evals (k,), evecs (N, k), mass (N,),
+    descr (N, p) L2(A)-normalised descriptors.
     """
     coefs = (mass[:, None] * evecs).T @ descr
     mult = multiplicative_operators(descr, evecs, mass)
@@ -109,11 +110,30 @@ def shape_operators(
     return ShapeOperators(coefs, evals, mult, orient)
 
 
-def _commutator_energy(fm: np.ndarray, ops_1: np.ndarray, ops_2: np.ndarray) -> tuple[float, np.ndarray]:
-    """0.5 sum_f |C X1_f - X2_f C|^2 and its gradient."""
-    res = fm[None] @ ops_1 - ops_2 @ fm[None]  # (p, k2, k1)
-    grad = (res @ ops_1.transpose(0, 2, 1) - ops_2.transpose(0, 2, 1) @ res).sum(axis=0)
-    return 0.5 * float(np.sum(res * res)), grad
+def _commutator(ops_1: np.ndarray, ops_2: np.ndarray):
+    """Function fm -> (0.5 sum_f |C X1_f - X2_f C|^2, gradient) for C = fm (k2, k1), X1 (p, k1, k1), X2 (p, k2, k2).
+
+    Expanded as a quadratic form, the gradient is C S1 + S2 C - sum_f X2_f C X1_f^T - sum_f X2_f^T C X1_f with
+    S1 = sum X1 X1^T and S2 = sum X2^T X2, precomputed here; each remaining sum over f is one stacked GEMM,
+    faster than p small products per evaluation. A homogeneous quadratic's energy is half <C, gradient>.
+    """
+    p, k1, _ = ops_1.shape
+    k2 = ops_2.shape[1]
+    x1_wide_t = np.ascontiguousarray(ops_1.transpose(0, 2, 1).reshape(p * k1, k1))  # [(f, l), j] = X1_f[j, l]
+    x1_tall = np.ascontiguousarray(ops_1.reshape(p * k1, k1))  # [(f, l), j] = X1_f[l, j]
+    x2_tall = np.ascontiguousarray(ops_2.reshape(p * k2, k2))  # [(f, i), m] = X2_f[i, m]
+    x2t_tall = np.ascontiguousarray(ops_2.transpose(0, 2, 1).reshape(p * k2, k2))  # [(f, i), m] = X2_f[m, i]
+    s1 = x1_wide_t.T @ x1_wide_t
+    s2 = x2_tall.T @ x2_tall
+
+    def energy(fm: np.ndarray) -> tuple[float, np.ndarray]:
+        # (X2_f C)[i, l] laid out as [i, (f, l)], so the sum over f and l is one product
+        cross = (x2_tall @ fm).reshape(p, k2, k1).transpose(1, 0, 2).reshape(k2, p * k1) @ x1_wide_t
+        cross += (x2t_tall @ fm).reshape(p, k2, k1).transpose(1, 0, 2).reshape(k2, p * k1) @ x1_tall
+        grad = fm @ s1 + s2 @ fm - cross
+        return 0.5 * float(np.sum(fm * grad)), grad
+
+    return energy
 
 
 def _commutator_hessian(ops_1: np.ndarray, ops_2: np.ndarray) -> np.ndarray:
@@ -169,14 +189,16 @@ def fm_energy(
     res_d = fm @ A - B
     e = 0.5 * weights.descr * np.sum(res_d * res_d) + 0.5 * weights.lap * np.sum(fm * fm * lap_mask)
     g = weights.descr * res_d @ A.T + weights.lap * fm * lap_mask
-    for w, op_1, op_2 in (
-        (weights.dcomm, ops_1.mult_ops, ops_2.mult_ops),
-        (weights.orient, ops_1.orient_ops, ops_2.orient_ops),
-    ):
-        if w and op_1 is not None and op_2 is not None:
-            ec, gc = _commutator_energy(fm, op_1, op_2)
-            e, g = e + w * ec, g + w * gc
+    for w, op_1, op_2 in _commutator_terms(ops_1, ops_2, weights):
+        ec, gc = _commutator(op_1, op_2)(fm)
+        e, g = e + w * ec, g + w * gc
     return e, g
+
+
+def _commutator_terms(ops_1: ShapeOperators, ops_2: ShapeOperators, weights: FitWeights) -> list:
+    """(weight, ops_1, ops_2) of the active commutator terms: descriptor commutativity, orientation."""
+    pairs = ((weights.dcomm, ops_1.mult_ops, ops_2.mult_ops), (weights.orient, ops_1.orient_ops, ops_2.orient_ops))
+    return [(w, o1, o2) for w, o1, o2 in pairs if w and o1 is not None and o2 is not None]
 
 
 def _commutator_hessian_trace(ops_1: np.ndarray, ops_2: np.ndarray) -> float:
@@ -207,7 +229,7 @@ def absolute_weights(ops_1: ShapeOperators, ops_2: ShapeOperators, weights: FitW
     return FitWeights(*out)
 
 
-DIRECT_MAX_UNKNOWNS = 4900  # k1 * k2: a dense Hessian of at most ~190 MB
+DIRECT_MAX_UNKNOWNS = 1600  # k1 * k2 (k = 40): beyond it L-BFGS is faster than the dense k^4 Hessian
 
 
 def fit_functional_map(
@@ -221,11 +243,12 @@ def fit_functional_map(
 ) -> np.ndarray:
     """Optimal functional map 1 -> 2, ``fm_12`` (k2, k1), for the energy of dossier §4.
 
-    ``first_coefficient`` is C[0, 0]: the coefficient of the constant of shape 2 in the image of the constant
-    of shape 1 (1 for unit-area shapes with positive constant eigenvectors). The first column is frozen at
-    (first_coefficient, 0, ..., 0). ``lap_mask`` is the kind of :func:`laplacian_mask`. The energy is quadratic, so ``solver="direct"`` solves its normal
-    equations exactly (Cholesky); ``"lbfgs"`` minimises it iteratively as pyFM does; ``"auto"`` picks direct
-    up to DIRECT_MAX_UNKNOWNS unknowns.
+    ``first_coefficient`` is C[0, 0]: the coefficient of the constant of shape 2 in the image of the
+    constant of shape 1 (1 for unit-area shapes with positive constant eigenvectors). The first column is
+    frozen at (first_coefficient, 0, ..., 0). ``lap_mask`` is the kind of :func:`laplacian_mask`.
+    The energy is quadratic, so ``solver="direct"`` solves its normal equations exactly (Cholesky);
+    ``"lbfgs"`` minimises it iteratively as pyFM does; ``"auto"`` picks direct up to
+    DIRECT_MAX_UNKNOWNS unknowns.
     """
     k1, k2 = len(ops_1.evals), len(ops_2.evals)
     w = absolute_weights(ops_1, ops_2, weights)
@@ -235,9 +258,17 @@ def fit_functional_map(
     if solver == "auto":
         solver = "direct" if k1 * k2 <= DIRECT_MAX_UNKNOWNS else "lbfgs"
     if solver == "lbfgs":
+        A, B = ops_1.descr_coefs, ops_2.descr_coefs
+        terms = [(wt, _commutator(o1, o2)) for wt, o1, o2 in _commutator_terms(ops_1, ops_2, w)]
 
         def energy(x):
-            e, g = fm_energy(x.reshape(k2, k1), ops_1, ops_2, w, mask)
+            fm = x.reshape(k2, k1)
+            res_d = fm @ A - B
+            e = 0.5 * w.descr * np.sum(res_d * res_d) + 0.5 * w.lap * np.sum(fm * fm * mask)
+            g = w.descr * res_d @ A.T + w.lap * fm * mask
+            for wt, term in terms:
+                ec, gc = term(fm)
+                e, g = e + wt * ec, g + wt * gc
             g[:, 0] = 0.0
             return e, g.ravel()
 
@@ -248,9 +279,8 @@ def fit_functional_map(
     A, B = ops_1.descr_coefs, ops_2.descr_coefs
     hess = np.kron(np.eye(k2), w.descr * (A @ A.T))
     hess[np.diag_indices_from(hess)] += w.lap * mask.ravel()
-    for wt, op_1, op_2 in ((w.dcomm, ops_1.mult_ops, ops_2.mult_ops), (w.orient, ops_1.orient_ops, ops_2.orient_ops)):
-        if wt and op_1 is not None and op_2 is not None:
-            hess += wt * _commutator_hessian(op_1, op_2)
+    for wt, op_1, op_2 in _commutator_terms(ops_1, ops_2, w):
+        hess += wt * _commutator_hessian(op_1, op_2)
     rhs = (w.descr * (B @ A.T)).ravel() - hess @ fixed.ravel()
     free = np.flatnonzero((np.arange(k2 * k1) % k1) != 0)
     h_ff = hess[np.ix_(free, free)]

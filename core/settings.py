@@ -46,8 +46,8 @@ class Settings:
     lap_mask: str = "resolvent"
     refine: str = "zoomout"
     zoomout_k_final: int = 100
-    zoomout_step: int = 1
-    zoomout_samples: int = 0
+    zoomout_step: int = 5
+    zoomout_samples: int = 2000
     seed: int = 0
 
     def __post_init__(self):

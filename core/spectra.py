@@ -85,8 +85,8 @@ def _solve_eigs(L: sp.csr_matrix, mass: np.ndarray, k: int, sigma: float, name: 
     last_error: Exception | None = None
     for s in (sigma, 10 * sigma, 0.1 * sigma):
         try:
-            # A symmetric ordering keeps the LU fill low on surface meshes (MMD on A^T+A)
-            lu = sla.splu(sp.csc_matrix(L - s * A), permc_spec="MMD_AT_PLUS_A")
+            # COLAMD, not MMD_AT_PLUS_A: the latter has less fill but its ordering takes minutes at 20k vertices
+            lu = sla.splu(sp.csc_matrix(L - s * A), permc_spec="COLAMD")
             op = sla.LinearOperator(L.shape, matvec=lu.solve, dtype=np.float64)
             evals, evecs = sla.eigsh(L, k=k, M=A, sigma=s, which="LM", OPinv=op, tol=1e-10)
             return evals, evecs

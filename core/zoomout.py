@@ -38,17 +38,37 @@ def zoomout(
     k2, k1 = fm_12.shape
     if k1 != k2:
         raise ValueError(f"zoomout expects a square functional map, got {fm_12.shape}")
-    if evecs_1.shape[1] < k_final or evecs_2.shape[1] < k_final:
+    sizes = [(k, k) for k in _sizes(k1, k_final, step)[1:]]
+    return zoomout_schedule(fm_12, evecs_1, evecs_2, mass_2, sizes, samples_1=samples_1, samples_2=samples_2)
+
+
+def zoomout_schedule(
+    fm_12: np.ndarray,
+    evecs_1: np.ndarray,
+    evecs_2: np.ndarray,
+    mass_2: np.ndarray,
+    sizes: list[tuple[int, int]],
+    *,
+    samples_1: np.ndarray | None = None,
+    samples_2: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """ZoomOut through a list of (k1, k2) basis sizes; rectangular sizes serve partial shapes.
+
+    fm_12 : (k2_0, k1_0); each iteration takes the vertex map of the current fm_12 and pulls back a
+    functional map of the next size. Returns (last fm_12, its dense p2p_21 (n2,)).
+    """
+    k_need_1 = max([fm_12.shape[1]] + [k1 for k1, _ in sizes])
+    k_need_2 = max([fm_12.shape[0]] + [k2 for _, k2 in sizes])
+    if evecs_1.shape[1] < k_need_1 or evecs_2.shape[1] < k_need_2:
         raise ValueError(
-            f"zoomout to {k_final} needs that many eigenvectors, got {evecs_1.shape[1]}, {evecs_2.shape[1]}"
+            f"zoomout needs {k_need_1} and {k_need_2} eigenvectors, got {evecs_1.shape[1]} and {evecs_2.shape[1]}"
         )
     sub = samples_1 is not None and samples_2 is not None
     e1 = evecs_1[samples_1] if sub else evecs_1
     e2 = evecs_2[samples_2] if sub else evecs_2
-    sizes = _sizes(k1, k_final, step)
-    for k_next in sizes[1:]:
+    for k1, k2 in sizes:
         p2p_21 = p2p_from_fm(fm_12, e1, e2)
-        fm_12 = fm_from_p2p(p2p_21, e1[:, :k_next], e2[:, :k_next], None if sub else mass_2)
+        fm_12 = fm_from_p2p(p2p_21, e1[:, :k1], e2[:, :k2], None if sub else mass_2)
     return fm_12, p2p_from_fm(fm_12, evecs_1, evecs_2)
 
 

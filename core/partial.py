@@ -1,0 +1,129 @@
+"""Partial-to-full refinement: rank/slope estimate, partial ZoomOut and Bidirectional Partial ZoomOut.
+
+Shape M is a part (a scan with holes or cut-offs), shape N the full shape. Spectra are unit-area per
+shape (core.spectra), so eigenvalues are compared in N's units after rescaling M's by the area ratio.
+Seed paper Algorithm 1, with the dossier's reading of its k_N update (§10, §20.1): a partial
+eigenfunction of index a corresponds to a full frequency of about a / slope, hence
+``k_N = ceil(k_M / slope)`` (the paper prints ``k_M * slope``, which contradicts its own r x 60 output).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .maps import fm_from_p2p
+from .spectra import Spectrum
+from .zoomout import bijective_step, zoomout_schedule
+
+
+def evals_in_units_of(spec: Spectrum, reference: Spectrum) -> np.ndarray:
+    """Eigenvalues (K,) of ``spec`` expressed in the unit-area units of ``reference``.
+
+    Unit-area eigenvalues are raw ones times the area, so the factor is area(reference) / area(spec).
+    """
+    return spec.evals * (reference.scale / spec.scale) ** 2
+
+
+def partial_rank(evals_part: np.ndarray, evals_full: np.ndarray, k_full: int) -> int:
+    """r = #{i : lam_part_i < lam_full_{k_full}} (count form, dossier §10), eigenvalues in common units.
+
+    evals_part (K_M,), evals_full (>= k_full,). slope = r / k_full estimates area(part) / area(full).
+    """
+    if k_full > len(evals_full):
+        raise ValueError(f"partial_rank needs {k_full} full-shape eigenvalues, got {len(evals_full)}")
+    return int(np.count_nonzero(evals_part < evals_full[k_full - 1]))
+
+
+def partial_sizes(k_init: int, rank: int, k_full: int, n_iter: int) -> list[tuple[int, int]]:
+    """The (k_M, k_N) sizes of Algorithm 1's iterations: k_M grows by ceil((r - k_init) / n_iter) up to r,
+    and k_N = min(k_full, ceil(k_M / slope)) with slope = r / k_full."""
+    slope = rank / k_full
+    increment = max(math.ceil((rank - k_init) / n_iter), 0)
+    sizes, k_m = [], k_init
+    for _ in range(n_iter):
+        k_m = min(k_m + increment, rank)
+        sizes.append((k_m, min(k_full, math.ceil(k_m / slope))))
+    return sizes
+
+
+@dataclass(frozen=True)
+class PartialRefinement:
+    """Result of Bidirectional Partial ZoomOut between part M and full N.
+
+    p2p_mn (N_M,) values on N; p2p_nm (N_N,) values on M; fm_nm (k_M, k_N) functions on N -> M (pulled
+    back by p2p_mn); fm_mn (k_N, k_M); rank r; slope r / k_full; area_ratio area(M) / area(N);
+    sizes: the (k_M, k_N) of each iteration.
+    """
+
+    p2p_mn: np.ndarray
+    p2p_nm: np.ndarray
+    fm_nm: np.ndarray
+    fm_mn: np.ndarray
+    rank: int
+    slope: float
+    area_ratio: float
+    sizes: list[tuple[int, int]]
+
+
+def bidirectional_partial_zoomout(
+    p2p_mn: np.ndarray,
+    p2p_nm: np.ndarray,
+    spec_m: Spectrum,
+    spec_n: Spectrum,
+    *,
+    k_full: int = 60,
+    n_iter: int = 5,
+    k_init: int | None = None,
+) -> PartialRefinement:
+    """Seed paper Algorithm 1: refine a part -> full map and its reverse together.
+
+    p2p_mn (N_M,) initial map part -> full (e.g. FSPM); p2p_nm (N_N,) initial map full -> part (e.g. its
+    inversion). spec_m needs more eigenpairs than the estimated rank, spec_n at least k_full.
+    k_init defaults to min(20, r // 2). Each iteration is a Bijective ZoomOut step (dossier §9) at
+    rectangular sizes; the returned vertex maps come from the last step.
+    """
+    if len(p2p_mn) != spec_m.n_vertices or len(p2p_nm) != spec_n.n_vertices:
+        raise ValueError(
+            f"p2p_mn must have {spec_m.n_vertices} entries and p2p_nm {spec_n.n_vertices}, "
+            f"got {len(p2p_mn)} and {len(p2p_nm)}"
+        )
+    rank = partial_rank(evals_in_units_of(spec_m, spec_n), spec_n.evals, k_full)
+    if rank < 2:
+        raise ValueError(f"the part's estimated rank is {rank}: too small a part for k_full = {k_full}")
+    if k_init is None:
+        k_init = min(20, rank // 2)
+    sizes = partial_sizes(k_init, rank, k_full, n_iter)
+    fm_mn = fm_nm = None
+    for k_m, k_n in sizes:
+        p2p_mn, p2p_nm, fm_mn, fm_nm = bijective_step(
+            p2p_mn, p2p_nm, spec_m.evecs[:, :k_m], spec_n.evecs[:, :k_n], spec_m.mass, spec_n.mass
+        )
+    return PartialRefinement(
+        p2p_mn=p2p_mn,
+        p2p_nm=p2p_nm,
+        fm_nm=fm_nm,
+        fm_mn=fm_mn,
+        rank=rank,
+        slope=rank / k_full,
+        area_ratio=(spec_m.scale / spec_n.scale) ** 2,
+        sizes=sizes,
+    )
+
+
+def partial_zoomout(
+    p2p_mn: np.ndarray, spec_m: Spectrum, spec_n: Spectrum, *, k_full: int = 60, n_iter: int = 10, k_init: int = 10
+) -> np.ndarray:
+    """One-directional partial ZoomOut of a part -> full vertex map (ZoomOut §5.2.5 with the slope rule).
+
+    p2p_mn (N_M,) values on N. Returns the refined p2p_mn (N_M,).
+    """
+    rank = partial_rank(evals_in_units_of(spec_m, spec_n), spec_n.evals, k_full)
+    k_init = min(k_init, rank)
+    sizes = partial_sizes(k_init, rank, k_full, n_iter)
+    k_n0 = min(k_full, math.ceil(k_init * k_full / rank))
+    fm_nm = fm_from_p2p(p2p_mn, spec_n.evecs[:, :k_n0], spec_m.evecs[:, :k_init], spec_m.mass)
+    # zoomout_schedule's shape 1 is the full shape here: sizes are (k_N, k_M)
+    return zoomout_schedule(fm_nm, spec_n.evecs, spec_m.evecs, spec_m.mass, [(k_n, k_m) for k_m, k_n in sizes])[1]
