@@ -32,6 +32,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from .maps import fm_from_p2p
 from .nn import nearest_neighbors
 from .sampling import farthest_point_sampling
 from .spectra import Spectrum
@@ -449,75 +450,95 @@ def descriptor_nn_map(descr_part: np.ndarray, descr_full: np.ndarray) -> np.ndar
 
 @dataclass
 class SanityReport:
-    """Figures the sanity check looks at (see :func:`sanity_check`)."""
+    """Figures the sanity check looks at (see :func:`sanity_check`).
+
+    orthonormality : max |Q^T Q - I|; objective_ratio : seed Eq. 5 objective at the dense solution over its
+    value at Q of the descriptor-NN map; data_residual : relative L2,1 residual of the dense solution;
+    coverage : distinct full vertices hit over the number expected; descriptor_gain : see sanity_check;
+    rank_ratio : (r / k) / area ratio.
+    """
 
     orthonormality: float
+    objective_ratio: float
     data_residual: float
     coverage: float
     descriptor_gain: float
     rank_ratio: float
-    madmm_decreased: bool
+
+
+def stiefel_from_map(p2p_pf: np.ndarray, evecs_part_r: np.ndarray, mass_part: np.ndarray, evecs_full: np.ndarray) -> np.ndarray:
+    """The point of St(k, r) nearest to the transposed functional map of a vertex map: polar factor of
+    fm_fp^T, fm_fp = Psi_r^T A_p Phi[p2p_pf] (r, k). p2p_pf (N_part,) values on the full shape;
+    evecs_part_r (N_part, r), mass_part (N_part,), evecs_full (N_full, k), one common unit. Returns (k, r)."""
+    fm_fp = fm_from_p2p(p2p_pf, evecs_full, evecs_part_r, mass_part)
+    u, _, vt = np.linalg.svd(fm_fp.T, full_matrices=False)
+    return u @ vt
 
 
 def sanity_check(
     Q: np.ndarray,
-    madmm: MADMMResult,
+    dense: MADMMResult,
+    objective_baseline: float,
     A_r: np.ndarray,
     B: np.ndarray,
     p2p_pf: np.ndarray,
+    p2p_nn: np.ndarray,
     descr_part: np.ndarray,
     descr_full: np.ndarray,
-    rank: int,
     area_ratio: float,
     settings: FSPMSettings,
 ) -> tuple[bool, str, SanityReport]:
     """Decide whether an FSPM result can be trusted. Returns (ok, reason, report); reason is "" when ok.
 
+    Q (k, r): final solution; dense: the dense MADMM run; objective_baseline: seed Eq. 5 objective (dense
+    problem) at the Stiefel point of the descriptor-NN map (:func:`stiefel_from_map`); A_r (r, q), B (k, q):
+    the dense problem; p2p_pf (N_part,): the FSPM map; p2p_nn (N_part,): the descriptor-NN map;
+    descr_part (N_part, q), descr_full (N_full, q); area_ratio: area of the part over the full shape's.
     Fails when
-    - Q is not finite or not orthonormal (||Q^T Q - I||_max > 1e-8);
-    - the dense MADMM did not lower the objective of seed Eq. 5;
-    - the data residual ||A_r - Q^T B||_{2,1} / ||A_r||_{2,1} of the dense solve (madmm.Q) exceeds max_data_residual:
-      no orthogonal Q explains the part's descriptors by the full shape's (unrelated descriptors);
+    - Q is not finite or not orthonormal (|Q^T Q - I|_max > 1e-8);
+    - the dense objective did not decrease, or ended above objective_baseline: the optimiser lost to plain
+      descriptor matching on its own objective;
+    - the relative data residual ||A_r - Q^T B||_{2,1} / ||A_r||_{2,1} of the dense solution exceeds
+      max_data_residual: no orthogonal Q explains the part's descriptors by the full shape's;
     - the map reaches fewer than min_coverage x min(N_part, area_ratio x N_full) distinct full vertices
       (a collapsed map);
-    - the descriptor gain (d_random - d_map) / (d_random - d_nn) is below min_descriptor_gain, where d is the
-      mean descriptor distance between matched vertices under a random map, the FSPM map and the descriptor
-      nearest-neighbour map (the simple initialiser): FSPM must do a fair part of what plain descriptor
-      matching achieves;
-    - (r / k) / area_ratio lies outside rank_ratio_range: the two spectra do not share a length unit.
+    - the descriptor gain (d_random - d_map) / (d_random - d_nn) is below min_descriptor_gain, d being the mean
+      descriptor distance between matched vertices under a random map, the FSPM map and the descriptor-NN
+      map: FSPM must achieve a fair part of what plain descriptor matching does;
+    - (r / k) / area_ratio lies outside rank_ratio_range, or the part is larger than the full shape: the two
+      spectra do not share a length unit.
     """
-    k = Q.shape[0]
+    k, r = Q.shape
     n_full = len(descr_full)
     reasons = []
-    finite = bool(np.all(np.isfinite(Q)))
-    ortho = float(np.abs(Q.T @ Q - np.eye(Q.shape[1])).max()) if finite else np.inf
-    if ortho > 1e-8:
+    ortho = float(np.abs(Q.T @ Q - np.eye(r)).max()) if np.all(np.isfinite(Q)) else np.inf
+    if not ortho <= 1e-8:
         reasons.append(f"Q is not orthonormal (|Q^T Q - I| = {ortho:.1e})")
-    decreased = bool(madmm.costs[-1] < madmm.costs[0])
-    if not decreased:
-        reasons.append(f"MADMM did not lower the objective ({madmm.costs[0]:.4g} -> {madmm.costs[-1]:.4g})")
-    Q_dense = madmm.Q
-    data_res = l21_norm(A_r - Q_dense.T @ B) / max(l21_norm(A_r), 1e-300) if np.all(np.isfinite(Q_dense)) else np.inf
-    if data_res > settings.max_data_residual:
+    start, end = float(dense.costs[0]), float(dense.costs[-1])
+    if not end < start:
+        reasons.append(f"MADMM did not lower the objective ({start:.4g} -> {end:.4g})")
+    ratio = end / objective_baseline if objective_baseline > 0 else np.inf
+    if not ratio <= 1.0:
+        reasons.append(f"objective {end:.4g} above that of the descriptor-NN map ({objective_baseline:.4g})")
+    data_res = l21_norm(A_r - dense.Q.T @ B) / max(l21_norm(A_r), 1e-300)
+    if not data_res <= settings.max_data_residual:
         reasons.append(f"descriptors poorly explained (relative L2,1 residual {data_res:.2f})")
-    expected = max(1.0, min(len(p2p_pf), area_ratio * n_full))
-    coverage = len(np.unique(p2p_pf)) / expected
+    hits = len(np.unique(p2p_pf))
+    coverage = hits / max(1.0, min(len(p2p_pf), area_ratio * n_full))
     if coverage < settings.min_coverage:
-        reasons.append(f"degenerate map: {len(np.unique(p2p_pf))} distinct full vertices (coverage {coverage:.2f})")
+        reasons.append(f"degenerate map: {hits} distinct full vertices (coverage {coverage:.2f})")
     Fp = np.asarray(descr_part, dtype=np.float64)
     Ff = np.asarray(descr_full, dtype=np.float64)
-    rng = np.random.default_rng(settings.seed)
-    d_map = float(np.linalg.norm(Fp - Ff[p2p_pf], axis=1).mean())
-    d_nn = float(np.linalg.norm(Fp - Ff[descriptor_nn_map(Fp, Ff)], axis=1).mean())
-    d_rand = float(np.linalg.norm(Fp - Ff[rng.integers(0, n_full, len(Fp))], axis=1).mean())
+    random_map = np.random.default_rng(settings.seed).integers(0, n_full, len(Fp))
+    d_map, d_nn, d_rand = (float(np.linalg.norm(Fp - Ff[m], axis=1).mean()) for m in (p2p_pf, p2p_nn, random_map))
     gain = (d_rand - d_map) / (d_rand - d_nn) if d_rand > d_nn else 0.0
     if gain < settings.min_descriptor_gain:
         reasons.append(f"descriptors barely better than a random map (gain {gain:.2f} of the descriptor-NN map)")
-    rank_ratio = (rank / k) / area_ratio
+    rank_ratio = (r / k) / area_ratio
     lo, hi = settings.rank_ratio_range
-    if not lo <= rank_ratio <= hi:
-        reasons.append(f"rank {rank}/{k} disagrees with the area ratio {area_ratio:.2f} (units differ?)")
-    report = SanityReport(ortho, data_res, coverage, gain, rank_ratio, decreased)
+    if not lo <= rank_ratio <= hi or area_ratio > 1.05:
+        reasons.append(f"rank {r}/{k} disagrees with the area ratio {area_ratio:.2f} (do the units differ?)")
+    report = SanityReport(ortho, ratio, data_res, coverage, gain, rank_ratio)
     return not reasons, "; ".join(reasons), report
 
 
@@ -652,8 +673,11 @@ def fspm(
         icps.append(icp)
         Q = res.Q
     t0 = time.perf_counter()
+    p2p_nn = descriptor_nn_map(descr_part, descr_full)
+    Q_nn = stiefel_from_map(p2p_nn, phi_p[:, :r], m_p, phi_f)
+    baseline = fspm_cost(Q_nn, lam, A[:r], B, settings.mu_dense)
     ok, reason, report = sanity_check(
-        Q, dense, A[:r], B, icp.p2p_pf, descr_part, descr_full, r, area_ratio, settings
+        Q, dense, baseline, A[:r], B, icp.p2p_pf, p2p_nn, descr_part, descr_full, area_ratio, settings
     )
     timings["sanity"] = time.perf_counter() - t0
     return FSPMResult(

@@ -23,6 +23,8 @@ def fm_from_p2p(p2p_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, ma
         raise ValueError(f"p2p_21 has {len(p2p_21)} entries but shape 2 has {len(evecs_2)} rows")
     pulled = evecs_1[p2p_21]
     if mass_2 is None:
+        if len(evecs_2) <= evecs_2.shape[1]:
+            raise ValueError(f"least squares on {len(evecs_2)} rows cannot determine {evecs_2.shape[1]} coefficients")
         return np.linalg.solve(evecs_2.T @ evecs_2, evecs_2.T @ pulled)
     return evecs_2.T @ (mass_2[:, None] * pulled)
 

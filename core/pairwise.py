@@ -29,6 +29,8 @@ class PairMaps:
     refined_ab (N_a,), refined_ba (N_b,): after refinement;
     fm_ab (k_b, k_a): the fitted functional map a -> b (functions on a to functions on b);
     reports: what inspect_mesh found on a and b; timings: seconds per stage; warnings: messages.
+    Partial pairs (a the part, b the full shape) also fill ``covered_b`` (N_b,) bool, the vertices of b
+    with a counterpart on a, and ``diagnostics`` (rank r, slope, area ratio, the initialiser used, ...).
     """
 
     initial_ab: np.ndarray
@@ -39,6 +41,8 @@ class PairMaps:
     reports: tuple[MeshReport, MeshReport]
     timings: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    covered_b: np.ndarray | None = None
+    diagnostics: dict = field(default_factory=dict)
 
 
 def shape_descriptors(spec: Spectrum, settings: Settings, landmarks: np.ndarray | None = None) -> np.ndarray:
@@ -80,7 +84,10 @@ def _check_landmarks(landmarks, n_a: int, n_b: int) -> tuple[np.ndarray | None, 
     return lm[:, 0], lm[:, 1]
 
 
-def _prepare(shape, name: str, settings: Settings) -> tuple[np.ndarray, np.ndarray, MeshReport, Spectrum]:
+def _prepare(
+    shape, name: str, settings: Settings, n_eigs: int | None = None
+) -> tuple[np.ndarray, np.ndarray, MeshReport, Spectrum]:
+    n_eigs = n_eigs or settings.n_eigs
     try:
         vertices, faces = shape
     except (TypeError, ValueError) as exc:
@@ -88,22 +95,30 @@ def _prepare(shape, name: str, settings: Settings) -> tuple[np.ndarray, np.ndarr
     V, F = validate_mesh(vertices, faces, name)
     report = inspect_mesh(V, F, name)
     require_clean(report)
-    if settings.n_eigs >= len(V):
-        raise MeshError(f"{name}: {len(V)} vertices is too few for {settings.n_eigs} eigenpairs")
-    spec = compute_spectrum(
-        V, F, settings.n_eigs, laplacian_kind=settings.laplacian, sigma=settings.eigsh_sigma, name=name
-    )
+    if n_eigs >= len(V):
+        raise MeshError(f"{name}: {len(V)} vertices is too few for {n_eigs} eigenpairs")
+    spec = compute_spectrum(V, F, n_eigs, laplacian_kind=settings.laplacian, sigma=settings.eigsh_sigma, name=name)
     return V, F, report, spec
 
 
-def match_pair(a, b, *, settings: Settings | None = None, landmarks=None, names=("a", "b")) -> PairMaps:
-    """Dense vertex maps in both directions between two full shapes.
+def match_pair(
+    a, b, *, settings: Settings | None = None, landmarks=None, partial: bool = False, names=("a", "b")
+) -> PairMaps:
+    """Dense vertex maps in both directions between two shapes.
 
-    a, b : (vertices (N, 3) float, faces (F, 3) int) in the user's units.
-    landmarks : optional (l, 2) int array of corresponding vertex pairs (vertex on a, vertex on b).
+    a, b : (vertices (N, 3) float, faces (F, 3) int) in the user's units (for ``partial=True`` in one
+    common unit: a is the part, b the full shape).
+    landmarks : optional (l, 2) int array of corresponding vertex pairs (vertex on a, vertex on b); full
+    shapes only.
     Returns PairMaps with initial_ab (N_a,), initial_ba (N_b,), refined_ab (N_a,), refined_ba (N_b,).
     """
     settings = settings or Settings()
+    if partial:
+        if landmarks is not None:
+            raise ValueError("landmarks are supported for full shapes only")
+        from .partial import match_partial  # partial builds on this module, so it is imported late
+
+        return match_partial(a, b, settings=settings, names=names)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     Va, Fa, rep_a, spec_a = _prepare(a, names[0], settings)

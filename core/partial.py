@@ -10,11 +10,17 @@ eigenfunction of index a corresponds to a full frequency of about a / slope, hen
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from .maps import fm_from_p2p
+from .fspm import fspm, spectrum_in_full_units
+from .maps import fm_from_p2p, invert_p2p
+from .nn import nearest_neighbors
+from .pairwise import PairMaps, _prepare
+from .settings import Settings
+from .shot import shot
 from .spectra import Spectrum
 from .zoomout import bijective_step, zoomout_schedule
 
@@ -127,3 +133,106 @@ def partial_zoomout(
     fm_nm = fm_from_p2p(p2p_mn, spec_n.evecs[:, :k_n0], spec_m.evecs[:, :k_init], spec_m.mass)
     # zoomout_schedule's shape 1 is the full shape here: sizes are (k_N, k_M)
     return zoomout_schedule(fm_nm, spec_n.evecs, spec_m.evecs, spec_m.mass, [(k_n, k_m) for k_m, k_n in sizes])[1]
+
+
+def covered_vertices(
+    p2p_mn: np.ndarray, p2p_nm: np.ndarray, vertices_n: np.ndarray, faces_n: np.ndarray, tolerance: float = 3.0
+) -> np.ndarray:
+    """(N_N,) bool: vertices v of the full shape whose round trip p2p_mn[p2p_nm[v]] comes back within
+    ``tolerance`` mean edge lengths of v, i.e. that the part covers consistently."""
+    edges = vertices_n[faces_n[:, [1, 2, 0]]] - vertices_n[faces_n]
+    mean_edge = float(np.linalg.norm(edges, axis=2).mean())
+    back = vertices_n[p2p_mn[p2p_nm]]
+    return np.linalg.norm(back - vertices_n, axis=1) <= tolerance * mean_edge
+
+
+def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
+    """Vertex maps between a part a and a full shape b (core.match_pair with partial=True).
+
+    Chain: spectra; SHOT with one absolute radius (from b's area) on both; FSPM part -> full (or, when
+    FSPM fails its sanity check or ``settings.partial_init == "descriptor_nn"``, SHOT nearest neighbours
+    refined by partial ZoomOut); inversion full -> part; Bidirectional Partial ZoomOut.
+    Returns PairMaps with covered_b and diagnostics (rank, slope, area ratio, initialiser, FSPM verdict).
+    """
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    Va, Fa, rep_a, spec_a = _prepare(a, names[0], settings, settings.partial_part_eigs)
+    Vb, Fb, rep_b, spec_b = _prepare(b, names[1], settings, max(settings.partial_k_full, settings.fspm.k))
+    timings["spectra"] = time.perf_counter() - t
+    warnings = rep_a.warnings + rep_b.warnings
+
+    t = time.perf_counter()
+    radius = settings.shot_radius_rel * spec_b.scale
+    descr_a = shot(Va, Fa, radius=radius, n_bins=settings.shot_bins, name=names[0])
+    descr_b = shot(Vb, Fb, radius=radius, n_bins=settings.shot_bins, name=names[1])
+    timings["descriptors"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    diagnostics: dict = {"initialiser": settings.partial_init}
+    initial_ab = None
+    if settings.partial_init == "fspm":
+        ev_a, phi_a, m_a = spectrum_in_full_units(spec_a, spec_b)
+        unit = 1.0 / spec_b.scale
+        result = fspm(
+            ev_a,
+            phi_a,
+            m_a,
+            Va * unit,
+            spec_b.evals,
+            spec_b.evecs,
+            spec_b.mass,
+            Vb * unit,
+            descr_a,
+            descr_b,
+            settings=settings.fspm,
+        )
+        diagnostics.update(fspm_ok=result.ok, fspm_reason=result.reason, fspm_rank=result.rank)
+        if result.ok:
+            initial_ab = result.p2p_pf
+        else:
+            warnings.append(f"{names[0]}: FSPM failed its sanity check ({result.reason}); used descriptor_nn")
+            diagnostics["initialiser"] = "descriptor_nn"
+    if initial_ab is None:
+        initial_ab = partial_zoomout(
+            nearest_neighbors(descr_b, descr_a), spec_a, spec_b, k_full=settings.partial_k_full
+        )
+    initial_ba, hit = invert_p2p(initial_ab, len(Vb), fill=settings.inversion_fill, vertices_i=Vb, seed=settings.seed)
+    timings["initial"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    refined = bidirectional_partial_zoomout(
+        initial_ab,
+        initial_ba,
+        spec_a,
+        spec_b,
+        k_full=settings.partial_k_full,
+        n_iter=settings.partial_iters,
+        k_init=settings.partial_k_init,
+    )
+    timings["zoomout"] = time.perf_counter() - t
+    covered = covered_vertices(refined.p2p_mn, refined.p2p_nm, Vb, Fb)
+    diagnostics.update(
+        rank=refined.rank,
+        slope=refined.slope,
+        area_ratio=refined.area_ratio,
+        sizes=refined.sizes,
+        initial_coverage=float(hit.mean()),
+        covered_fraction=float(covered.mean()),
+    )
+    if abs(refined.slope - refined.area_ratio) > 0.5 * refined.area_ratio:
+        warnings.append(
+            f"{names[0]}: rank slope {refined.slope:.2f} far from the area ratio {refined.area_ratio:.2f} "
+            "(extra components or too few eigenpairs?)"
+        )
+    return PairMaps(
+        initial_ab=initial_ab,
+        initial_ba=initial_ba,
+        refined_ab=refined.p2p_mn,
+        refined_ba=refined.p2p_nm,
+        fm_ab=refined.fm_mn,
+        reports=(rep_a, rep_b),
+        timings=timings,
+        warnings=warnings,
+        covered_b=covered,
+        diagnostics=diagnostics,
+    )

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+
+from .fspm import FSPMSettings
 
 
 @dataclass(frozen=True)
@@ -20,14 +24,26 @@ class Settings:
     Initial functional map (full shapes)
       fit_k: size of the fitted functional map (paper: 60).
       w_descr, w_lap, w_dcomm, w_orient: weights of descriptor preservation, Laplacian commutativity,
-        descriptor commutativity and orientation preservation (paper: 1, 0.1, 1, 1). The orientation
-        weight is relative: it is rescaled to the other terms' energy at the identity.
+        descriptor commutativity and orientation preservation (paper: 1, 0.1, 1, 1). The weights are
+        relative: each term is divided by its mean curvature (see fmap.absolute_weights).
+      lap_mask: "resolvent" (Ren et al. 2019, bounded; default) or "standard" ((lam_i - lam_j)^2).
     Refinement
       refine: "zoomout" (each direction on its own, dossier §8) or "bijective" (dossier §9).
       zoomout_k_final: final basis size (ZoomOut's usual 100).
       zoomout_step: growth of the basis per iteration.
       zoomout_samples: vertices (farthest-point samples) the iterations run on; 0 = all vertices.
         The final vertex map is always dense.
+    Partial shapes (match_pair(..., partial=True): a is the part, b the full shape)
+      partial_init: "fspm" (paper) or "descriptor_nn" (SHOT nearest neighbours + partial ZoomOut; also the
+        automatic fallback, with a warning, when FSPM fails its sanity check).
+      shot_radius_rel: SHOT support radius as a fraction of sqrt(area of the full shape), used on both.
+      shot_bins: SHOT cosine bins (paper: 16, i.e. 512 dimensions).
+      fspm: FSPM parameters (core.fspm.FSPMSettings, paper values).
+      inversion_fill: "random" (paper) or "nearest": how the full -> part inversion fills unhit vertices.
+      partial_k_full: final full-shape basis size of Bidirectional Partial ZoomOut (paper: 60).
+      partial_iters: its iterations n_ZM (paper: 5).
+      partial_k_init: its starting partial size (None: min(20, r / 2)).
+      partial_part_eigs: eigenpairs computed on the part (must exceed the estimated rank).
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """
@@ -48,6 +64,15 @@ class Settings:
     zoomout_k_final: int = 100
     zoomout_step: int = 5
     zoomout_samples: int = 2000
+    partial_init: str = "fspm"
+    shot_radius_rel: float = 0.12
+    shot_bins: int = 16
+    fspm: FSPMSettings = field(default_factory=FSPMSettings)
+    inversion_fill: str = "random"
+    partial_k_full: int = 60
+    partial_iters: int = 5
+    partial_k_init: int | None = None
+    partial_part_eigs: int = 100
     seed: int = 0
 
     def __post_init__(self):
@@ -56,17 +81,37 @@ class Settings:
             "descriptor": ("wks", "hks"),
             "refine": ("zoomout", "bijective"),
             "lap_mask": ("resolvent", "standard"),
+            "partial_init": ("fspm", "descriptor_nn"),
+            "inversion_fill": ("random", "nearest"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"Settings.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("fit_k", "zoomout_k_final", "zoomout_step", "descriptor_energies", "descriptor_step"):
+        for name in (
+            "fit_k",
+            "zoomout_k_final",
+            "zoomout_step",
+            "descriptor_energies",
+            "descriptor_step",
+            "shot_bins",
+            "partial_k_full",
+            "partial_iters",
+            "partial_part_eigs",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings.{name} must be >= 1, got {getattr(self, name)}")
         if self.zoomout_k_final < self.fit_k:
             raise ValueError(f"Settings.zoomout_k_final ({self.zoomout_k_final}) must be >= fit_k ({self.fit_k})")
-        if self.zoomout_samples < 0:
-            raise ValueError(f"Settings.zoomout_samples must be >= 0, got {self.zoomout_samples}")
+        if self.zoomout_samples < 0 or 0 < self.zoomout_samples <= self.zoomout_k_final:
+            raise ValueError(
+                f"Settings.zoomout_samples must be 0 (all vertices) or more than zoomout_k_final "
+                f"({self.zoomout_k_final}): least squares on fewer samples than basis functions is underdetermined; "
+                f"got {self.zoomout_samples}"
+            )
+        for name in ("w_descr", "w_lap", "w_dcomm", "w_orient"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"Settings.{name} must be a finite weight >= 0, got {value}")
 
     @property
     def n_eigs(self) -> int:

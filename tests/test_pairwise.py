@@ -206,22 +206,11 @@ def test_defaults_are_valid_and_eigenpair_count_covers_every_stage():
         Settings().fit_k = 3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core/settings.py Settings.__post_init__ accepts 0 < zoomout_samples < zoomout_k_final: the "
-    "subsampled least squares in core/maps.py fm_from_p2p (mass_2=None) is then underdetermined and "
-    "match_pair silently returns garbage (measured mean error 0.45 with zoomout_samples=20)",
-)
 def test_fewer_samples_than_the_final_basis_is_rejected():
     with pytest.raises(ValueError, match="Settings.zoomout_samples"):
         Settings(fit_k=30, zoomout_k_final=60, zoomout_samples=20)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core/settings.py Settings.__post_init__ does not check the energy weights w_descr, w_lap, "
-    "w_dcomm, w_orient: negative or NaN weights reach fit_functional_map",
-)
 @pytest.mark.parametrize("field, value", [("w_descr", -1.0), ("w_lap", -0.1), ("w_dcomm", float("nan"))])
 def test_negative_or_nan_weights_are_rejected(field, value):
     with pytest.raises(ValueError, match=f"Settings.{field}"):

@@ -1,12 +1,14 @@
 """Laplacian eigenpairs: A-orthonormality, the eigen-equation, ordering, scaling and rigid invariance,
 one zero eigenvalue per connected component, the cache, the point-cloud operator, bad k.
 
-Reference eigenvalues come from our own dense generalised eigensolver on the raw operator, so the
-shift-invert path, the unit-area rescaling and the sort are checked against an independent solve.
+Reference eigenvalues come from our own plain eigsh on the raw operator, so the shift-invert path,
+the unit-area rescaling and the sort are checked against an independent solve.
 """
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
 from scipy.spatial.transform import Rotation
 
 from core.mesh import MeshError, face_areas
@@ -27,11 +29,12 @@ def spec(shape):
     return compute_spectrum(*shape, K)
 
 
-def dense_evals(L, mass, k):
-    """The k smallest eigenvalues of L x = lam diag(mass) x by a dense solve (independent of eigsh):
-    those of the symmetric D^-1/2 L D^-1/2, D = diag(mass)."""
-    d = 1.0 / np.sqrt(mass)
-    return np.linalg.eigvalsh(d[:, None] * L.toarray() * d[None, :])[:k]
+def reference_evals(L, mass, k):
+    """The k smallest eigenvalues of L x = lam diag(mass) x in the mesh's own units, by a plain eigsh with
+    scipy's default factorisation and another shift (independent of compute_spectrum's solve)."""
+    shift = -0.01 / mass.sum()  # below the spectrum, whatever the units
+    evals = sla.eigsh(L, k=k, M=sp.diags(mass), sigma=shift, which="LM", return_eigenvectors=False)
+    return np.sort(evals)
 
 
 def abs_overlap(spec_1, spec_2):
@@ -58,7 +61,7 @@ def test_evals_ascending_first_zero_and_match_a_dense_solve(shape, spec):
     assert spec.evals[1] > 1.0  # connected unit-area shape: a clear gap above the constant
     L, mass = laplacian(*shape)
     # unit area: the mass is divided by the area, so the eigenvalues are multiplied by it
-    reference = dense_evals(L, mass, K) * mass.sum()
+    reference = reference_evals(L, mass, K) * mass.sum()
     np.testing.assert_allclose(spec.evals[1:], reference[1:], rtol=1e-8)
     assert abs(reference[0]) < 1e-8
 
@@ -98,7 +101,7 @@ def test_raw_laplacian_eigenvalues_scale_as_inverse_square(shape):
     L_1, m_1 = laplacian(V, F)
     L_s, m_s = laplacian(s * V, F)
     np.testing.assert_allclose(m_s, s**2 * m_1, rtol=1e-10)
-    np.testing.assert_allclose(dense_evals(L_s, m_s, 8)[1:], dense_evals(L_1, m_1, 8)[1:] / s**2, rtol=1e-8)
+    np.testing.assert_allclose(reference_evals(L_s, m_s, 8)[1:], reference_evals(L_1, m_1, 8)[1:] / s**2, rtol=1e-8)
 
 
 def test_rigid_motion_leaves_the_spectrum_unchanged(shape, spec):
@@ -187,7 +190,7 @@ def test_point_cloud_laplacian_option(shape, spec):
     np.testing.assert_allclose(pc.evecs.T @ (pc.mass[:, None] * pc.evecs), np.eye(K), atol=1e-8)
     assert pc.evals[0] == 0.0 and np.all(np.diff(pc.evals) >= 0)
     L, mass = laplacian(V, F, "point_cloud")
-    np.testing.assert_allclose(pc.evals[1:], dense_evals(L, mass, K)[1:] * mass.sum(), rtol=1e-8)
+    np.testing.assert_allclose(pc.evals[1:], reference_evals(L, mass, K)[1:] * mass.sum(), rtol=1e-8)
     # another discretisation of the same surface: the same low spectrum within a factor 2, not equal to it
     assert not np.allclose(pc.evals, spec.evals)
     ratio = pc.evals[1:6] / spec.evals[1:6]
