@@ -129,3 +129,34 @@ def load_faust_shape(faust_dir, name):
     if truth_rows.max() >= len(vertices):
         raise DataFileError(f"{name}.vts: vertex id {truth_rows.max() + 1} beyond {len(vertices)} vertices")
     return vertices, faces, truth_rows
+
+
+PFARM_FULL = "smpl-base-neutro"
+
+
+def pfarm_cuts(pfarm_dir):
+    """The partial shapes of `pfarm_partial`: a list of `(cut, subject)`, e.g. `(1, "13-2")`, sorted by subject, cut.
+
+    Shape `cut-{cut}--{subject}.off` is matched to the full shape `PFARM_FULL` by its `.map` file.
+    """
+    cuts = []
+    for path in (Path(pfarm_dir) / "shapes").glob("cut-*--*.off"):
+        cut, subject = path.stem[len("cut-"):].split("--", 1)
+        cuts.append((int(cut), subject))
+    return sorted(cuts, key=lambda c: (c[1], c[0]))
+
+
+def load_pfarm_cut(pfarm_dir, cut, subject, n_full):
+    """One partial shape of `pfarm_partial`: `(vertices (N,3), faces (F,3), truth (N,))`.
+
+    `truth[q]` is the 0-based vertex of the full shape (`n_full` vertices) matched to vertex q of the part.
+    """
+    pfarm_dir = Path(pfarm_dir)
+    name = f"cut-{cut}--{subject}"
+    vertices, faces = read_off(pfarm_dir / "shapes" / f"{name}.off")
+    truth = read_map(pfarm_dir / "maps" / f"{name}_{PFARM_FULL}.map")
+    if len(truth) != len(vertices):
+        raise DataFileError(f"{name}_{PFARM_FULL}.map: {len(truth)} rows for {len(vertices)} vertices of {name}")
+    if truth.max() >= n_full:
+        raise DataFileError(f"{name}_{PFARM_FULL}.map: vertex id {truth.max()} beyond {n_full} full-shape vertices")
+    return vertices, faces, truth

@@ -285,9 +285,12 @@ def fit_functional_map(
     free = np.flatnonzero((np.arange(k2 * k1) % k1) != 0)
     h_ff = hess[np.ix_(free, free)]
     try:
-        x_free = scipy.linalg.solve(h_ff, rhs[free], assume_a="pos")
+        # numpy's Cholesky, then two triangular solves: scipy.linalg.solve(assume_a="pos") also estimates the
+        # condition number and was ~10x slower here
+        factor = np.linalg.cholesky(h_ff)
+        x_free = scipy.linalg.cho_solve((factor, True), rhs[free], check_finite=False)
     except np.linalg.LinAlgError:
-        x_free = scipy.linalg.lstsq(h_ff, rhs[free])[0]
+        x_free = np.linalg.lstsq(h_ff, rhs[free], rcond=None)[0]
     out = fixed.ravel().copy()
     out[free] = x_free
     return out.reshape(k2, k1)

@@ -582,8 +582,8 @@ def make_collection(
     """A reference (shape 0, `n_vertices`, rest pose) and n_shapes - 1 instances.
 
     Each instance has about n_vertices * U(0.8, 1.2) vertices (at least 500), its own sampling, a random pose of size
-    `deform`, and with `rigid` a random rotation, translation and log-uniform scale in [1/4, 4]. With
-    `partial`, each instance is cut by one or two random planes, each removing 10-30 % of its vertices
+    `deform`, and with `rigid` a random rotation, translation and (full collections only: partial scans keep
+    the reference's units) a log-uniform scale in [1/4, 4]. With `partial`, each instance is cut by one or two random planes, each removing 10-30 % of its vertices
     (then the largest connected piece is kept).
     """
     if not isinstance(n_shapes, (int, np.integer)) or n_shapes < 1:
@@ -596,7 +596,8 @@ def make_collection(
             shape = make_shape(n_vertices, seed=int(shape_seed))
         else:
             n = max(_MIN_VERTICES, int(round(n_vertices * rng.uniform(0.8, 1.2))))
-            scale = _random_scale(rng) if rigid else 1.0
+            # scans of one subject share its units: partial matching compares absolute sizes
+            scale = _random_scale(rng) if rigid and not partial else 1.0
             shape = make_shape(n, seed=int(shape_seed), deform=deform, rigid=rigid, scale=scale)
         ids = np.arange(len(shape.vertices), dtype=np.int64)
         cut = shape
