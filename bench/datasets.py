@@ -43,12 +43,12 @@ def read_off(path):
     try:
         n_vertices, n_faces = int(tokens[1]), int(tokens[2])
         pos = 4
-        vertices = np.array(tokens[pos:pos + 3 * n_vertices], dtype=np.float64).reshape(n_vertices, 3)
+        vertices = np.array(tokens[pos : pos + 3 * n_vertices], dtype=np.float64).reshape(n_vertices, 3)
         pos += 3 * n_vertices
         triangles = []
         for _ in range(n_faces):
             n_corners = int(tokens[pos])
-            corners = [int(t) for t in tokens[pos + 1:pos + 1 + n_corners]]
+            corners = [int(t) for t in tokens[pos + 1 : pos + 1 + n_corners]]
             if len(corners) != n_corners or n_corners < 3:
                 raise DataFileError(f"{path}: truncated or degenerate face list")
             triangles.extend((corners[0], corners[i], corners[i + 1]) for i in range(1, n_corners - 1))
@@ -141,7 +141,7 @@ def pfarm_cuts(pfarm_dir):
     """
     cuts = []
     for path in (Path(pfarm_dir) / "shapes").glob("cut-*--*.off"):
-        cut, subject = path.stem[len("cut-"):].split("--", 1)
+        cut, subject = path.stem[len("cut-") :].split("--", 1)
         cuts.append((int(cut), subject))
     return sorted(cuts, key=lambda c: (c[1], c[0]))
 

@@ -84,8 +84,13 @@ def run_pyfm(shape_a, shape_b, zoomout_step):
 def run_ours(shape_a, shape_b, fit_k, zoomout_step, names):
     """`core.match_pair` on one pair; returns (initial_ab (N_a,), refined_ab (N_a,), timings, warnings)."""
     settings = Settings(
-        fit_k=fit_k, zoomout_k_final=K_FINAL, zoomout_step=zoomout_step,
-        descriptor="wks", descriptor_energies=WKS_ENERGIES, descriptor_step=WKS_STEP, **WEIGHTS,
+        fit_k=fit_k,
+        zoomout_k_final=K_FINAL,
+        zoomout_step=zoomout_step,
+        descriptor="wks",
+        descriptor_energies=WKS_ENERGIES,
+        descriptor_step=WKS_STEP,
+        **WEIGHTS,
     )
     res = match_pair(shape_a, shape_b, settings=settings, names=names)
     return res.initial_ab, res.refined_ab, dict(res.timings), list(res.warnings)
@@ -129,8 +134,13 @@ def run_pair(faust_dir, name_a, name_b, zoomout_step, method):
             score(shape_b, rows_a, sym_rows_a, truth_b, p2p, method) for p2p in run["maps"]
         )
         record[key] = {
-            "initial": e_init, "refined": e_ref, "initial_mirrored": m_init, "refined_mirrored": m_ref,
-            "flipped": bool(m_ref > FLIP_FRACTION), "timings": run["timings"], "warnings": run["warnings"],
+            "initial": e_init,
+            "refined": e_ref,
+            "initial_mirrored": m_init,
+            "refined_mirrored": m_ref,
+            "flipped": bool(m_ref > FLIP_FRACTION),
+            "timings": run["timings"],
+            "warnings": run["warnings"],
         }
     record["evaluate_seconds"] = time.perf_counter() - t
     return record
@@ -186,8 +196,10 @@ def print_report(records, summary, targets):
             r = rec[key]
             line += f"{r['initial']:>11.4f}{r['refined']:>10.4f}{flag[r['flipped']]}"
         print(line)
-    print(f"{'mean':<24}" + "".join(
-        f"{summary[key]['initial']:>11.4f}{summary[key]['refined']:>10.4f} " for key, _ in METHODS))
+    print(
+        f"{'mean':<24}"
+        + "".join(f"{summary[key]['initial']:>11.4f}{summary[key]['refined']:>10.4f} " for key, _ in METHODS)
+    )
     print()
     print("Seconds per pair (mean). ours: both directions A->B and B->A; pyFM: the direction A->B only.")
     stages = ("spectra", "descriptors", "initial", "zoomout", "initial+zoomout")
@@ -198,26 +210,41 @@ def print_report(records, summary, targets):
     print("(pyFM 'initial' = fit + its vertex map; the K=60 row reuses the K=35 run's spectra)")
     print()
     for key, label in METHODS:
-        flipped = [f"{rec['a']}->{rec['b'][-3:]} ({rec[key]['refined']:.4f}, {rec[key]['refined_mirrored']:.1%}"
-                   " mirrored)" for rec in records if rec[key]["flipped"]]
+        flipped = [
+            f"{rec['a']}->{rec['b'][-3:]} ({rec[key]['refined']:.4f}, {rec[key]['refined_mirrored']:.1%} mirrored)"
+            for rec in records
+            if rec[key]["flipped"]
+        ]
         print(f"flipped pairs, {label}: {', '.join(flipped) or 'none'}")
     print()
     for key, label in (("ours_k35", "ours K=35 (same settings)"), ("ours_k60", "ours K=60 (paper)")):
         t = targets[key]
-        print(f"target error, {label}: refined {t['refined_error']:.4f} <= pyFM {t['pyfm_refined_error']:.4f}"
-              f" : {verdict[t['error_pass']]}")
-        print(f"target time,  {label}: (initial + ZoomOut) / pyFM (fit + ZoomOut) = {t['time_ratio']:.3f}"
-              f" <= {TIME_RATIO_TARGET:.3f} : {verdict[t['time_pass']]}")
+        print(
+            f"target error, {label}: refined {t['refined_error']:.4f} <= pyFM {t['pyfm_refined_error']:.4f}"
+            f" : {verdict[t['error_pass']]}"
+        )
+        print(
+            f"target time,  {label}: (initial + ZoomOut) / pyFM (fit + ZoomOut) = {t['time_ratio']:.3f}"
+            f" <= {TIME_RATIO_TARGET:.3f} : {verdict[t['time_pass']]}"
+        )
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-dir", type=Path, default=DEFAULT_DATA_DIR, help="the shared data folder")
     parser.add_argument("--pairs", type=int, default=10, help="number of test pairs within 080-099")
-    parser.add_argument("--zoomout-step", type=int, default=5,
-                        help="basis growth per ZoomOut iteration, for both libraries (must divide 65 and 40)")
-    parser.add_argument("--geodesic", choices=("heat", "graph"), default="heat",
-                        help="geodesic solver of core.evaluate (the data README's figures used graph distances)")
+    parser.add_argument(
+        "--zoomout-step",
+        type=int,
+        default=5,
+        help="basis growth per ZoomOut iteration, for both libraries (must divide 65 and 40)",
+    )
+    parser.add_argument(
+        "--geodesic",
+        choices=("heat", "graph"),
+        default="heat",
+        help="geodesic solver of core.evaluate (the data README's figures used graph distances)",
+    )
     parser.add_argument("--json", type=Path, help="also write every figure to this JSON file")
     args = parser.parse_args(argv)
     if (K_FINAL - FIT_K) % args.zoomout_step or (K_FINAL - PAPER_FIT_K) % args.zoomout_step:
@@ -231,15 +258,20 @@ def main(argv=None):
         return 0
 
     pairs = faust_pairs(faust_dir, first=args.pairs)
-    print(f"faust_5k: {len(pairs)} pairs; pyFM (pyfmaps) {pyfm_version}; "
-          f"ZoomOut step {args.zoomout_step}; geodesics: {args.geodesic}; {os.cpu_count()} CPUs")
+    print(
+        f"faust_5k: {len(pairs)} pairs; pyFM (pyfmaps) {pyfm_version}; "
+        f"ZoomOut step {args.zoomout_step}; geodesics: {args.geodesic}; {os.cpu_count()} CPUs"
+    )
     t_start = time.perf_counter()
     records = []
     for name_a, name_b in pairs:
         rec = run_pair(faust_dir, name_a, name_b, args.zoomout_step, args.geodesic)
         records.append(rec)
-        print(f"{name_a} -> {name_b}: " + "  ".join(
-            f"{label} {rec[key]['initial']:.4f}/{rec[key]['refined']:.4f}" for key, label in METHODS), flush=True)
+        print(
+            f"{name_a} -> {name_b}: "
+            + "  ".join(f"{label} {rec[key]['initial']:.4f}/{rec[key]['refined']:.4f}" for key, label in METHODS),
+            flush=True,
+        )
     summary, targets = summarize(records)
     print_report(records, summary, targets)
     wall = time.perf_counter() - t_start
@@ -247,13 +279,21 @@ def main(argv=None):
     if args.json:
         out = {
             "settings": {
-                "fit_k": FIT_K, "paper_fit_k": PAPER_FIT_K, "k_final": K_FINAL, "zoomout_step": args.zoomout_step,
-                "wks_energies": WKS_ENERGIES, "wks_step": WKS_STEP, **WEIGHTS, "geodesic": args.geodesic,
+                "fit_k": FIT_K,
+                "paper_fit_k": PAPER_FIT_K,
+                "k_final": K_FINAL,
+                "zoomout_step": args.zoomout_step,
+                "wks_energies": WKS_ENERGIES,
+                "wks_step": WKS_STEP,
+                **WEIGHTS,
+                "geodesic": args.geodesic,
                 "error": "geodesic on B / sqrt(area(B)), rows of A.vts -> B.vts",
             },
-            "environment": {"pyfmaps": pyfm_version, "numpy": np.__version__,
-                            "cpu_count": os.cpu_count()},
-            "pairs": records, "summary": summary, "targets": targets, "wall_seconds": wall,
+            "environment": {"pyfmaps": pyfm_version, "numpy": np.__version__, "cpu_count": os.cpu_count()},
+            "pairs": records,
+            "summary": summary,
+            "targets": targets,
+            "wall_seconds": wall,
         }
         args.json.write_text(json.dumps(out, indent=2) + "\n")
         print(f"wrote {args.json}")

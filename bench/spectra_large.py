@@ -51,7 +51,9 @@ def run(n_vertices, k, seed):
         t = time.perf_counter()
         child = subprocess.run(
             [sys.executable, __file__, "--worker", str(mesh_path), str(k), str(result_path)],
-            capture_output=True, text=True, check=False,
+            capture_output=True,
+            text=True,
+            check=False,
         )
         child_seconds = time.perf_counter() - t
         if child.returncode != 0:
@@ -96,13 +98,19 @@ def main(argv=None):
 
     fig = run(args.vertices, args.k, args.seed)
     verdict = {True: "PASS", False: "FAIL"}
-    print(f"mesh: generated creature, {fig['n_vertices']} vertices, {fig['n_faces']} faces "
-          f"(generated in {fig['generate_seconds']:.1f} s, not counted)")
-    print(f"spectrum K = {fig['k']}: {fig['spectrum_seconds']:.2f} s in the child "
-          f"({fig['child_wall_seconds']:.2f} s child wall time incl. interpreter start and I/O)")
+    print(
+        f"mesh: generated creature, {fig['n_vertices']} vertices, {fig['n_faces']} faces "
+        f"(generated in {fig['generate_seconds']:.1f} s, not counted)"
+    )
+    print(
+        f"spectrum K = {fig['k']}: {fig['spectrum_seconds']:.2f} s in the child "
+        f"({fig['child_wall_seconds']:.2f} s child wall time incl. interpreter start and I/O)"
+    )
     print(f"peak memory of the child (ru_maxrss): {fig['peak_rss_bytes'] / 2**20:.0f} MiB")
-    print(f"check: max |Phi^T A Phi - I| = {fig['orthonormality_error']:.1e}, "
-          f"lambda_1 = {fig['lambda_1']:.3f}, lambda_K = {fig['lambda_k']:.1f} (unit area)")
+    print(
+        f"check: max |Phi^T A Phi - I| = {fig['orthonormality_error']:.1e}, "
+        f"lambda_1 = {fig['lambda_1']:.3f}, lambda_K = {fig['lambda_k']:.1f} (unit area)"
+    )
     print(f"target time   < {TARGET_SECONDS:.0f} s : {verdict[fig['pass_time']]}")
     print(f"target memory < {TARGET_BYTES / 2**30:.0f} GiB: {verdict[fig['pass_memory']]}")
     if args.json:

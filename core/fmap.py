@@ -259,16 +259,26 @@ def fit_functional_map(
         solver = "direct" if k1 * k2 <= DIRECT_MAX_UNKNOWNS else "lbfgs"
     if solver == "lbfgs":
         A, B = ops_1.descr_coefs, ops_2.descr_coefs
-        terms = [(wt, _commutator(o1, o2)) for wt, o1, o2 in _commutator_terms(ops_1, ops_2, w)]
+        # all commutator terms as one: w |C X1 - X2 C|^2 = |C (sqrt(w) X1) - (sqrt(w) X2) C|^2, so each
+        # evaluation is a few large products instead of many small ones
+        terms = _commutator_terms(ops_1, ops_2, w)
+        commutator = (
+            _commutator(
+                np.concatenate([np.sqrt(wt) * o1 for wt, o1, _ in terms]),
+                np.concatenate([np.sqrt(wt) * o2 for wt, _, o2 in terms]),
+            )
+            if terms
+            else None
+        )
 
         def energy(x):
             fm = x.reshape(k2, k1)
             res_d = fm @ A - B
             e = 0.5 * w.descr * np.sum(res_d * res_d) + 0.5 * w.lap * np.sum(fm * fm * mask)
             g = w.descr * res_d @ A.T + w.lap * fm * mask
-            for wt, term in terms:
-                ec, gc = term(fm)
-                e, g = e + wt * ec, g + wt * gc
+            if commutator is not None:
+                ec, gc = commutator(fm)
+                e, g = e + ec, g + gc
             g[:, 0] = 0.0
             return e, g.ravel()
 

@@ -15,8 +15,8 @@ sparse, well-spread "delta" descriptors built from the best matches (:func:`spar
 Units. Part and full shape must share one length scale: a part cut from a shape has a smaller area, and its
 eigenvalues are the full shape's up to that area ratio (this is what makes ``r`` meaningful). Spectra from
 :func:`core.spectra.compute_spectrum` are normalised per shape, so they must be brought to a common unit
-first, :func:`spectrum_in_full_units` does it. Internally everything is rescaled to the full shape of unit
-area, so the parameters below are unit-free.
+first: :func:`spectrum_in_full_units` does it, :func:`fspm_spectra` wraps the whole call. Internally
+everything is rescaled to the full shape of unit area, so the parameters are unit-free.
 
 Direction (dossier §0.1): a = part, b = full. ``p2p_pf`` (N_part,) holds, for every part vertex, a vertex of the
 full shape (the API's ``x_ab``); ``fm_fp`` (r, k) is the functional map full -> part, the pull-back by p2p_pf.
@@ -62,16 +62,21 @@ class FSPMSettings:
     retraction: "qr" (sign-fixed QR) or "polar".
     icp_iters: spectral ICP iterations (paper: 25); icp_tol: stop when the mean embedding distance improves
       by less than this fraction of itself (the reference's absolute 5e-6 depends on its units).
+    icp_samples: part vertices (farthest-point samples) the ICP iterations run on, 0 = all; the final
+      vertex map is always dense. Not in the paper: it only makes large scans faster.
     sparse_rounds: re-solves with delta functions after the dense solve (the reference's num_reiterate: 1).
     n_deltas: delta functions per re-solve (paper: 400; reference: 1000).
     delta_radius_rel: radius of each delta ball, in units of sqrt(area of the full shape). The paper's
       "radius 7" has no stated unit (the torso scans are in mm, so about 0.02 sqrt(area)); the reference
       default is sqrt(area / n_deltas), 0.05 for 400 deltas, adopted here.
     kept_fraction: fraction of part vertices, ranked by embedding residual after ICP, among which the delta
-      centres are sampled. The paper says the best 10 %, the reference code keeps 90 %.
+      centres are sampled. The paper says the best 10 %, the reference code keeps 90 %. 50 % was as good as
+      or better than both on synthetic parts with noisy descriptors (the best 10 % cluster where the dense
+      map is already right, so the deltas stop being well spread; 90 % lets in wrong matches), and all
+      three agree within 0.01 of mean geodesic error on the PFARM partial scans with SHOT.
     min_coverage, max_data_residual, min_descriptor_gain, rank_ratio_range: thresholds of the sanity
       check, see :func:`sanity_check`.
-    seed: seeds the farthest-point sampling of the delta centres.
+    seed: seeds the farthest-point samplings (ICP rows, delta centres).
     """
 
     k: int = 40
@@ -83,12 +88,13 @@ class FSPMSettings:
     retraction: str = "qr"
     icp_iters: int = 25
     icp_tol: float = 1e-4
+    icp_samples: int = 2000
     sparse_rounds: int = 1
     n_deltas: int = 400
     delta_radius_rel: float = 0.05
-    kept_fraction: float = 0.9
+    kept_fraction: float = 0.5
     min_coverage: float = 0.15
-    max_data_residual: float = 0.8
+    max_data_residual: float = 0.6
     min_descriptor_gain: float = 0.25
     rank_ratio_range: tuple[float, float] = (0.5, 2.0)
     seed: int = 0
@@ -96,10 +102,12 @@ class FSPMSettings:
     def __post_init__(self):
         if self.retraction not in RETRACTIONS:
             raise ValueError(f"FSPMSettings.retraction must be one of {RETRACTIONS}, got {self.retraction!r}")
-        for name in ("k", "madmm_iters", "stiefel_iters", "n_deltas"):
+        if self.k < 2:
+            raise ValueError(f"FSPMSettings.k must be >= 2, got {self.k}")
+        for name in ("madmm_iters", "stiefel_iters", "n_deltas"):
             if getattr(self, name) < 1:
                 raise ValueError(f"FSPMSettings.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("icp_iters", "sparse_rounds"):
+        for name in ("icp_iters", "icp_samples", "sparse_rounds"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FSPMSettings.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("mu_dense", "mu_sparse", "delta_radius_rel", "stiefel_tol", "icp_tol"):
@@ -359,7 +367,7 @@ class ICPResult:
 
     R : (r, r) orthogonal; p2p_pf : (N_part,) nearest full vertex of each part vertex in the final embedding;
     residuals : (N_part,) embedding distance of each part vertex to its match; errors : (n+1,) mean residual
-    of the initial matching and of every accepted iteration.
+    (over the rows iterated on) of the initial matching and of every accepted iteration.
     """
 
     R: np.ndarray
@@ -368,28 +376,38 @@ class ICPResult:
     errors: np.ndarray
 
 
-def spectral_icp(emb_part: np.ndarray, emb_full: np.ndarray, *, max_iter: int = 25, tol: float = 1e-4) -> ICPResult:
+def spectral_icp(
+    emb_part: np.ndarray,
+    emb_full: np.ndarray,
+    *,
+    max_iter: int = 25,
+    tol: float = 1e-4,
+    samples: np.ndarray | None = None,
+) -> ICPResult:
     """Orthogonal-Procrustes ICP between spectral embeddings (dossier §5 step 4).
 
     emb_part : (N_part, r) rows of Psi[:, :r]; emb_full : (N_full, r) rows of Phi Q.
     Alternates the nearest full row of every rotated part row ``emb_part @ R`` with the rotation R (r, r)
     minimising ||emb_part R - emb_full[matches]||_F (SVD of the r x r cross-covariance), from R = I.
     Stops when the mean distance grows (the last rotation is undone) or improves by less than tol of itself.
+    samples : optional (s,) part vertex ids the iterations run on (an r x r rotation needs far fewer rows
+    than a dense scan has); the returned map and residuals are always dense, from the final R.
     """
     r = emb_part.shape[1]
     R = np.eye(r)
+    iter_part = emb_part if samples is None else emb_part[samples]
 
-    def match(R):
-        moved = emb_part @ R
+    def match(rows, R):
+        moved = rows @ R
         m = nearest_neighbors(emb_full, moved)
         return m, np.linalg.norm(moved - emb_full[m], axis=1)
 
-    matches, dist = match(R)
+    matches, dist = match(iter_part, R)
     errors = [float(dist.mean())]
     for _ in range(max_iter):
-        u, _, vt = np.linalg.svd(emb_part.T @ emb_full[matches])
+        u, _, vt = np.linalg.svd(iter_part.T @ emb_full[matches])
         R_new = u @ vt
-        m_new, d_new = match(R_new)
+        m_new, d_new = match(iter_part, R_new)
         err = float(d_new.mean())
         if err > errors[-1]:
             break
@@ -397,6 +415,8 @@ def spectral_icp(emb_part: np.ndarray, emb_full: np.ndarray, *, max_iter: int = 
         errors.append(err)
         if errors[-2] - err < tol * errors[-2]:
             break
+    if samples is not None:
+        matches, dist = match(emb_part, R)
     return ICPResult(R, matches, dist, np.asarray(errors))
 
 
@@ -466,7 +486,9 @@ class SanityReport:
     rank_ratio: float
 
 
-def stiefel_from_map(p2p_pf: np.ndarray, evecs_part_r: np.ndarray, mass_part: np.ndarray, evecs_full: np.ndarray) -> np.ndarray:
+def stiefel_from_map(
+    p2p_pf: np.ndarray, evecs_part_r: np.ndarray, mass_part: np.ndarray, evecs_full: np.ndarray
+) -> np.ndarray:
     """The point of St(k, r) nearest to the transposed functional map of a vertex map: polar factor of
     fm_fp^T, fm_fp = Psi_r^T A_p Phi[p2p_pf] (r, k). p2p_pf (N_part,) values on the full shape;
     evecs_part_r (N_part, r), mass_part (N_part,), evecs_full (N_full, k), one common unit. Returns (k, r)."""
@@ -551,10 +573,12 @@ class FSPMResult:
     """Output of :func:`fspm` (a = part, b = full).
 
     p2p_pf : (N_part,) int, vertex of the full shape matched to each part vertex (``x_ab``).
-    rank : r; Q : (k, r) the final Stiefel matrix; fm_fp : (r, k) functional map full -> part, R^T Q^T with
+    rank : r; Q : (k, r) the final Stiefel matrix; fm_fp : (r, k) functional map full -> part, R Q^T with
       R the final ICP rotation (the pull-back by p2p_pf on the first r part eigenfunctions).
     ok, reason : the sanity check's verdict; the pipeline falls back to the simple initialiser when not ok.
     sanity : the figures behind the verdict.
+    p2p_nn : (N_part,) int, the descriptor nearest-neighbour map (:func:`descriptor_nn_map`), the simple
+      initialiser's starting point, computed for the check anyway.
     madmm : one MADMMResult per solve (dense first, then each sparse round); icp : one ICPResult per solve;
     timings : seconds per stage.
     """
@@ -566,6 +590,7 @@ class FSPMResult:
     ok: bool
     reason: str
     sanity: SanityReport
+    p2p_nn: np.ndarray
     madmm: list[MADMMResult] = field(default_factory=list)
     icp: list[ICPResult] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
@@ -620,7 +645,8 @@ def fspm(
     ev_p, phi_p, m_p, v_p = _check_inputs("part", evals_part, evecs_part, mass_part, vertices_part, descr_part, k)
     ev_f, phi_f, m_f, v_f = _check_inputs("full", evals_full, evecs_full, mass_full, vertices_full, descr_full, k)
     if np.shape(descr_part)[1] != np.shape(descr_full)[1]:
-        raise FSPMError(f"part and full descriptors differ in width: {np.shape(descr_part)[1]} vs {np.shape(descr_full)[1]}")
+        q_p, q_f = np.shape(descr_part)[1], np.shape(descr_full)[1]
+        raise FSPMError(f"part and full descriptors differ in width: {q_p} (part) vs {q_f} (full)")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     area = float(m_f.sum())
@@ -646,8 +672,11 @@ def fspm(
     Q = np.eye(k, r)
     dense = madmm_l21(Q, lam, A[:r], B, settings.mu_dense, **solve)
     timings["madmm_dense"] = time.perf_counter() - t0
+    icp_args = dict(max_iter=settings.icp_iters, tol=settings.icp_tol)
+    if 0 < settings.icp_samples < len(v_p):
+        icp_args["samples"] = farthest_point_sampling(v_p, settings.icp_samples, seed=settings.seed)
     t0 = time.perf_counter()
-    icp = spectral_icp(phi_p[:, :r], phi_f @ dense.Q, max_iter=settings.icp_iters, tol=settings.icp_tol)
+    icp = spectral_icp(phi_p[:, :r], phi_f @ dense.Q, **icp_args)
     timings["icp_dense"] = time.perf_counter() - t0
     madmms, icps = [dense], [icp]
     Q = dense.Q
@@ -667,7 +696,7 @@ def fspm(
         res = madmm_l21(Q, lam, A_s[:r], B_s, settings.mu_sparse, **solve)
         timings[f"madmm_sparse_{round_}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        icp = spectral_icp(phi_p[:, :r], phi_f @ res.Q, max_iter=settings.icp_iters, tol=settings.icp_tol)
+        icp = spectral_icp(phi_p[:, :r], phi_f @ res.Q, **icp_args)
         timings[f"icp_sparse_{round_}"] = time.perf_counter() - t0
         madmms.append(res)
         icps.append(icp)
@@ -684,10 +713,11 @@ def fspm(
         p2p_pf=icp.p2p_pf,
         rank=r,
         Q=Q,
-        fm_fp=icp.R.T @ Q.T,
+        fm_fp=icp.R @ Q.T,
         ok=ok,
         reason=reason,
         sanity=report,
+        p2p_nn=p2p_nn,
         madmm=madmms,
         icp=icps,
         timings=timings,

@@ -1,7 +1,8 @@
 """Partial-to-full refinement: rank/slope estimate, partial ZoomOut and Bidirectional Partial ZoomOut.
 
-Shape M is a part (a scan with holes or cut-offs), shape N the full shape. Spectra are unit-area per
-shape (core.spectra), so eigenvalues are compared in N's units after rescaling M's by the area ratio.
+Shape M is a part (a scan with holes or cut-offs), shape N the full shape, both in one length unit.
+Spectra are unit-area per shape (core.spectra), so eigenvalues are compared in N's units after
+rescaling M's by the area ratio (core.fspm.spectrum_in_full_units).
 Seed paper Algorithm 1, with the dossier's reading of its k_N update (§10, §20.1): a partial
 eigenfunction of index a corresponds to a full frequency of about a / slope, hence
 ``k_N = ceil(k_M / slope)`` (the paper prints ``k_M * slope``, which contradicts its own r x 60 output).
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fspm import fspm, spectrum_in_full_units
+from .fspm import estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
 from .nn import nearest_neighbors
 from .pairwise import PairMaps, _prepare
@@ -25,22 +26,12 @@ from .spectra import Spectrum
 from .zoomout import bijective_step, zoomout_schedule
 
 
-def evals_in_units_of(spec: Spectrum, reference: Spectrum) -> np.ndarray:
-    """Eigenvalues (K,) of ``spec`` expressed in the unit-area units of ``reference``.
+def part_rank(spec_m: Spectrum, spec_n: Spectrum, k_full: int) -> int:
+    """Rank r of the part -> full functional map at full size k_full, eigenvalues compared in N's units.
 
-    Unit-area eigenvalues are raw ones times the area, so the factor is area(reference) / area(spec).
+    slope = r / k_full estimates area(part) / area(full) (dossier §10, count form).
     """
-    return spec.evals * (reference.scale / spec.scale) ** 2
-
-
-def partial_rank(evals_part: np.ndarray, evals_full: np.ndarray, k_full: int) -> int:
-    """r = #{i : lam_part_i < lam_full_{k_full}} (count form, dossier §10), eigenvalues in common units.
-
-    evals_part (K_M,), evals_full (>= k_full,). slope = r / k_full estimates area(part) / area(full).
-    """
-    if k_full > len(evals_full):
-        raise ValueError(f"partial_rank needs {k_full} full-shape eigenvalues, got {len(evals_full)}")
-    return int(np.count_nonzero(evals_part < evals_full[k_full - 1]))
+    return estimate_rank(spectrum_in_full_units(spec_m, spec_n)[0], spec_n.evals, k_full)
 
 
 def partial_sizes(k_init: int, rank: int, k_full: int, n_iter: int) -> list[tuple[int, int]]:
@@ -96,7 +87,7 @@ def bidirectional_partial_zoomout(
             f"p2p_mn must have {spec_m.n_vertices} entries and p2p_nm {spec_n.n_vertices}, "
             f"got {len(p2p_mn)} and {len(p2p_nm)}"
         )
-    rank = partial_rank(evals_in_units_of(spec_m, spec_n), spec_n.evals, k_full)
+    rank = part_rank(spec_m, spec_n, k_full)
     if rank < 2:
         raise ValueError(f"the part's estimated rank is {rank}: too small a part for k_full = {k_full}")
     if k_init is None:
@@ -126,7 +117,7 @@ def partial_zoomout(
 
     p2p_mn (N_M,) values on N. Returns the refined p2p_mn (N_M,).
     """
-    rank = partial_rank(evals_in_units_of(spec_m, spec_n), spec_n.evals, k_full)
+    rank = part_rank(spec_m, spec_n, k_full)
     k_init = min(k_init, rank)
     sizes = partial_sizes(k_init, rank, k_full, n_iter)
     k_n0 = min(k_full, math.ceil(k_init * k_full / rank))

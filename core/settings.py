@@ -63,7 +63,7 @@ class Settings:
     refine: str = "zoomout"
     zoomout_k_final: int = 100
     zoomout_step: int = 5
-    zoomout_samples: int = 2000
+    zoomout_samples: int = 1500
     partial_init: str = "fspm"
     shot_radius_rel: float = 0.12
     shot_bins: int = 16

@@ -581,10 +581,11 @@ def make_collection(
 ) -> SyntheticCollection:
     """A reference (shape 0, `n_vertices`, rest pose) and n_shapes - 1 instances.
 
-    Each instance has about n_vertices * U(0.8, 1.2) vertices (at least 500), its own sampling, a random pose of size
-    `deform`, and with `rigid` a random rotation, translation and (full collections only: partial scans keep
-    the reference's units) a log-uniform scale in [1/4, 4]. With `partial`, each instance is cut by one or two random planes, each removing 10-30 % of its vertices
-    (then the largest connected piece is kept).
+    Each instance has about n_vertices * U(0.8, 1.2) vertices (at least 500), its own sampling, a random pose
+    of size `deform`, and with `rigid` a random rotation, translation and (full collections only: partial
+    scans keep the reference's units) a log-uniform scale in [1/4, 4]. With `partial`, each instance is cut
+    by one or two random planes, each removing 10-30 % of its vertices (then the largest connected piece is
+    kept).
     """
     if not isinstance(n_shapes, (int, np.integer)) or n_shapes < 1:
         raise SyntheticError(f"synthetic collection: n_shapes must be a positive integer, got {n_shapes}")

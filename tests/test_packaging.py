@@ -93,9 +93,7 @@ def _run_in_fresh_python(code: str) -> dict:
         "sys.modules['roifmap_ext'] = ext\n"
         "spec.loader.exec_module(ext)\n"
     )
-    proc = subprocess.run(
-        [sys.executable, "-c", prelude + code], capture_output=True, text=True, cwd="/", timeout=60
-    )
+    proc = subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, cwd="/", timeout=60)
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -225,9 +223,7 @@ def _blender_ext() -> Path:
 @pytest.mark.bpy
 def test_blender_validates_and_builds_the_source_tree(tmp_path):
     tool = _blender_ext()
-    validate = subprocess.run(
-        [sys.executable, str(tool), "validate", str(REPO_ROOT)], capture_output=True, text=True
-    )
+    validate = subprocess.run([sys.executable, str(tool), "validate", str(REPO_ROOT)], capture_output=True, text=True)
     assert validate.returncode == 0, validate.stdout + validate.stderr
     build = subprocess.run(
         [

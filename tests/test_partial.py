@@ -12,8 +12,7 @@ from core.evaluate import mean_geodesic_error
 from core.maps import invert_p2p
 from core.partial import (
     bidirectional_partial_zoomout,
-    evals_in_units_of,
-    partial_rank,
+    part_rank,
     partial_sizes,
     partial_zoomout,
 )
@@ -53,10 +52,10 @@ def test_rank_slope_tracks_area_ratio(full, part):
     _, spec_n = full
     _, _, _, spec_m = part
     area_ratio = (spec_m.scale / spec_n.scale) ** 2
-    rank = partial_rank(evals_in_units_of(spec_m, spec_n), spec_n.evals, 60)
+    rank = part_rank(spec_m, spec_n, 60)
     assert abs(rank / 60 - area_ratio) <= 0.2 * area_ratio
-    # the full shape against itself has rank k_full exactly (strict inequality drops the k-th one only if tied)
-    assert partial_rank(spec_n.evals, spec_n.evals, 60) == 59
+    # the full shape against itself: every eigenvalue below the largest one
+    assert part_rank(spec_n, spec_n, 60) == 59
 
 
 def test_sizes_follow_the_slope_rule():
