@@ -197,6 +197,7 @@ def refine_pair(
         spec_b.mass,
         k_final=k_final,
         step=step,
+        samples_1=samples_a,
         samples_2=samples_b,
     )
     _, refined_ab = zoomout(
@@ -206,6 +207,7 @@ def refine_pair(
         spec_a.mass,
         k_final=k_final,
         step=step,
+        samples_1=samples_b,
         samples_2=samples_a,
     )
     return refined_ab, refined_ba

@@ -26,20 +26,20 @@ def zoomout(
     *,
     k_final: int,
     step: int = 1,
+    samples_1: np.ndarray | None = None,
     samples_2: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine a square functional map 1 -> 2 from size k to k_final.
 
     fm_12 : (k, k); evecs_1 : (n1, >=k_final); evecs_2 : (n2, >=k_final); mass_2 : (n2,).
-    samples_2 : optional vertices (s2,) of shape 2 whose images the iterations compute (ZoomOut §4.2.3);
-      the images range over all of shape 1, and the last pull-back and vertex map are dense.
+    samples_1, samples_2 : optional vertex subsets (s1,), (s2,) on which the iterations run.
     Returns (fm_12 (k_final, k_final), p2p_21 (n2,) values on shape 1), the dense map of the final fm_12.
     """
     k2, k1 = fm_12.shape
     if k1 != k2:
         raise ValueError(f"zoomout expects a square functional map, got {fm_12.shape}")
     sizes = [(k, k) for k in _sizes(k1, k_final, step)[1:]]
-    return zoomout_schedule(fm_12, evecs_1, evecs_2, mass_2, sizes, samples_2=samples_2)
+    return zoomout_schedule(fm_12, evecs_1, evecs_2, mass_2, sizes, samples_1=samples_1, samples_2=samples_2)
 
 
 def zoomout_schedule(
@@ -49,6 +49,7 @@ def zoomout_schedule(
     mass_2: np.ndarray,
     sizes: list[tuple[int, int]],
     *,
+    samples_1: np.ndarray | None = None,
     samples_2: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """ZoomOut through a list of (k1, k2) basis sizes; rectangular sizes serve partial shapes.
@@ -62,16 +63,12 @@ def zoomout_schedule(
         raise ValueError(
             f"zoomout needs {k_need_1} and {k_need_2} eigenvectors, got {evecs_1.shape[1]} and {evecs_2.shape[1]}"
         )
-    # only the query side is subsampled: images stay free on all of shape 1, so no quantisation to samples
-    sub = samples_2 is not None
+    sub = samples_1 is not None and samples_2 is not None
+    e1 = evecs_1[samples_1] if sub else evecs_1
     e2 = evecs_2[samples_2] if sub else evecs_2
     for k1, k2 in sizes:
-        p2p_21 = p2p_from_fm(fm_12, evecs_1, e2)
-        fm_12 = fm_from_p2p(p2p_21, evecs_1[:, :k1], e2[:, :k2], None if sub else mass_2)
-    if sub and sizes:
-        # one dense, mass-weighted pull-back at the final size: least squares on samples is slightly off
-        k1, k2 = sizes[-1]
-        fm_12 = fm_from_p2p(p2p_from_fm(fm_12, evecs_1, evecs_2), evecs_1[:, :k1], evecs_2[:, :k2], mass_2)
+        p2p_21 = p2p_from_fm(fm_12, e1, e2)
+        fm_12 = fm_from_p2p(p2p_21, e1[:, :k1], e2[:, :k2], None if sub else mass_2)
     return fm_12, p2p_from_fm(fm_12, evecs_1, evecs_2)
 
 

@@ -86,7 +86,7 @@ def coverage(p2p, n_target):
 def test_identity_is_a_fixed_point_of_the_documented_size(iso, k0, step, subsample):
     e, m = iso["evecs_1"], iso["mass_1"]
     samples = farthest_point_sampling(iso["V1"], 300) if subsample else None
-    fm, p2p = zoomout(np.eye(k0), e, e, m, k_final=30, step=step, samples_2=samples)
+    fm, p2p = zoomout(np.eye(k0), e, e, m, k_final=30, step=step, samples_1=samples, samples_2=samples)
     assert fm.shape == (30, 30)
     np.testing.assert_allclose(fm, np.eye(30), atol=1e-9)
     assert_same_up_to_near_ties(p2p, np.arange(len(e)), iso["F1"])
@@ -105,8 +105,8 @@ def test_permutation_is_recovered_from_a_small_start(iso, k0, eps):
     np.testing.assert_allclose(fm_21, np.diag(iso["signs"]), atol=1e-8)
 
 
-def test_subsampled_iterations_recover_the_permutation(iso):
-    # only the queries are subsampled; images range over all of shape 1 and the last pull-back is dense
+def test_subsampled_iterations_on_corresponding_samples_recover_the_permutation(iso):
+    samples_1 = farthest_point_sampling(iso["V1"], 300)
     _, p2p_21 = zoomout(
         noisy_start(iso, 6, 0.2),
         iso["evecs_1"],
@@ -114,9 +114,26 @@ def test_subsampled_iterations_recover_the_permutation(iso):
         iso["mass_2"],
         k_final=K,
         step=2,
-        samples_2=farthest_point_sampling(iso["V2"], 300),
+        samples_1=samples_1,
+        samples_2=iso["inv"][samples_1],
     )
     assert_same_up_to_near_ties(p2p_21, iso["perm"], iso["F1"])
+
+
+def test_subsampled_iterations_on_independent_samples_stay_accurate(iso):
+    # samples that do not correspond cost accuracy, but less than half an edge length on average
+    _, p2p_21 = zoomout(
+        noisy_start(iso, 6, 0.2),
+        iso["evecs_1"],
+        iso["evecs_2"],
+        iso["mass_2"],
+        k_final=K,
+        step=2,
+        samples_1=farthest_point_sampling(iso["V1"], 300),
+        samples_2=farthest_point_sampling(iso["V2"], 300),
+    )
+    assert np.mean(p2p_21 == iso["perm"]) > 0.8
+    assert mean_geodesic_error(iso["V1"], iso["F1"], p2p_21, iso["perm"]) < 0.01
 
 
 def test_zoomout_improves_a_coarse_map_on_a_deformed_pair(pair):
@@ -277,7 +294,7 @@ def test_zoomout_from_vertex_maps_ignores_eigenvector_signs(pair, flipped, subsa
     def chain(evecs_a, evecs_b):
         fm_ab = fm_from_p2p(pair["p2p_ba"], evecs_a[:, :8], evecs_b[:, :8], pair["sb"].mass)
         _, p2p_ba = zoomout(
-            fm_ab, evecs_a, evecs_b, pair["sb"].mass, k_final=K, step=4, samples_2=samples_b
+            fm_ab, evecs_a, evecs_b, pair["sb"].mass, k_final=K, step=4, samples_1=samples_a, samples_2=samples_b
         )
         return p2p_ba
 
