@@ -84,9 +84,11 @@ def _check_landmarks(landmarks, n_a: int, n_b: int) -> tuple[np.ndarray | None, 
     return lm[:, 0], lm[:, 1]
 
 
-def _prepare(
+def prepare_shape(
     shape, name: str, settings: Settings, n_eigs: int | None = None
 ) -> tuple[np.ndarray, np.ndarray, MeshReport, Spectrum]:
+    """Validated (vertices (N, 3), faces (F, 3)), their MeshReport and n_eigs eigenpairs (default
+    settings.n_eigs) of one (vertices, faces) input; MeshError names the shape."""
     n_eigs = n_eigs or settings.n_eigs
     try:
         vertices, faces = shape
@@ -121,8 +123,8 @@ def match_pair(
         return match_partial(a, b, settings=settings, names=names)
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    Va, Fa, rep_a, spec_a = _prepare(a, names[0], settings)
-    Vb, Fb, rep_b, spec_b = _prepare(b, names[1], settings)
+    Va, Fa, rep_a, spec_a = prepare_shape(a, names[0], settings)
+    Vb, Fb, rep_b, spec_b = prepare_shape(b, names[1], settings)
     lm_a, lm_b = _check_landmarks(landmarks, len(Va), len(Vb))
     timings["spectra"] = time.perf_counter() - t
 

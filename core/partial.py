@@ -19,7 +19,7 @@ import numpy as np
 from .fspm import estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
 from .nn import nearest_neighbors
-from .pairwise import PairMaps, _prepare
+from .pairwise import PairMaps, prepare_shape
 from .settings import Settings
 from .shot import shot
 from .spectra import Spectrum
@@ -147,8 +147,8 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     """
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    Va, Fa, rep_a, spec_a = _prepare(a, names[0], settings, settings.partial_part_eigs)
-    Vb, Fb, rep_b, spec_b = _prepare(b, names[1], settings, max(settings.partial_k_full, settings.fspm.k))
+    Va, Fa, rep_a, spec_a = prepare_shape(a, names[0], settings, settings.partial_part_eigs)
+    Vb, Fb, rep_b, spec_b = prepare_shape(b, names[1], settings, max(settings.partial_k_full, settings.fspm.k))
     timings["spectra"] = time.perf_counter() - t
     warnings = rep_a.warnings + rep_b.warnings
 
