@@ -161,6 +161,13 @@ def match_pair(
     )
 
 
+def zoomout_samples(vertices: np.ndarray, settings: Settings) -> np.ndarray | None:
+    """(s,) farthest-point samples the ZoomOut iterations run on, or None for all vertices."""
+    if not settings.zoomout_samples or settings.zoomout_samples >= len(vertices):
+        return None
+    return farthest_point_sampling(vertices, settings.zoomout_samples, seed=settings.seed)
+
+
 def refine_pair(
     p2p_ab: np.ndarray,
     p2p_ba: np.ndarray,
@@ -173,10 +180,8 @@ def refine_pair(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refined (p2p_ab (N_a,), p2p_ba (N_b,)) by ZoomOut in each direction or by Bijective ZoomOut."""
     k_final = settings.zoomout_k_final
-    samples_a = samples_b = None
-    if settings.zoomout_samples:
-        samples_a = farthest_point_sampling(vertices_a, settings.zoomout_samples, seed=settings.seed)
-        samples_b = farthest_point_sampling(vertices_b, settings.zoomout_samples, seed=settings.seed)
+    # the refinements run dense unless both shapes are subsampled
+    samples_a, samples_b = zoomout_samples(vertices_a, settings), zoomout_samples(vertices_b, settings)
     if settings.refine == "bijective":
         return bijective_zoomout(
             p2p_ab,

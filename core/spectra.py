@@ -2,15 +2,19 @@
 
 Shapes are rescaled to unit area before the solve, so eigenvalues, descriptors and every later
 threshold are unit-free; ``Spectrum.scale`` (sqrt of the original area) converts back.
-Results are cached by content, so a repeated request for the same geometry costs nothing.
+Results are cached by content, so a repeated request for the same geometry costs nothing; with
+``set_disk_cache(folder)`` they also persist across processes (a worker process of the Blender add-on).
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
+import tempfile
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import robust_laplacian
@@ -108,6 +112,58 @@ def _solve_eigs(L: sp.csr_matrix, mass: np.ndarray, k: int, sigma: float, name: 
 _CACHE: OrderedDict[str, Spectrum] = OrderedDict()
 _CACHE_SIZE = 32
 _VERSION = "spectra-1"
+_DISK_CACHE: Path | None = None
+
+
+def set_disk_cache(folder) -> None:
+    """Also keep spectra as .npz files in ``folder`` (created if needed); None turns the disk cache off."""
+    global _DISK_CACHE
+    if folder is None:
+        _DISK_CACHE = None
+        return
+    path = Path(folder)
+    path.mkdir(parents=True, exist_ok=True)
+    _DISK_CACHE = path
+
+
+def _disk_load(key: str) -> Spectrum | None:
+    if _DISK_CACHE is None:
+        return None
+    file = _DISK_CACHE / f"{key}.npz"
+    try:
+        with np.load(file, allow_pickle=False) as data:
+            L = sp.csr_matrix((data["L_data"], data["L_indices"], data["L_indptr"]), shape=tuple(data["L_shape"]))
+            return Spectrum(
+                data["evals"], data["evecs"], data["mass"], L, float(data["scale"]), str(data["laplacian"])
+            )
+    except (OSError, KeyError, ValueError):
+        return None  # absent or unreadable (a partial write of another process): recompute
+
+
+def _disk_store(key: str, spec: Spectrum) -> None:
+    if _DISK_CACHE is None:
+        return
+    L = spec.stiffness
+    # write then rename, so a concurrent reader never sees half a file
+    fd, tmp = tempfile.mkstemp(dir=_DISK_CACHE, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as out:
+            np.savez(
+                out,
+                evals=spec.evals,
+                evecs=spec.evecs,
+                mass=spec.mass,
+                scale=spec.scale,
+                laplacian=spec.laplacian,
+                L_data=L.data,
+                L_indices=L.indices,
+                L_indptr=L.indptr,
+                L_shape=np.array(L.shape),
+            )
+        os.replace(tmp, _DISK_CACHE / f"{key}.npz")
+    except OSError as exc:
+        warnings.warn(f"spectra disk cache: could not write to {_DISK_CACHE} ({exc})", stacklevel=3)
+        Path(tmp).unlink(missing_ok=True)
 
 
 def _key(vertices: np.ndarray, faces: np.ndarray | None, kind: str, sigma: float) -> str:
@@ -140,6 +196,10 @@ def compute_spectrum(
         raise MeshError(f"{name}: cannot compute {k} eigenpairs on a mesh of {len(V)} vertices (need k < N)")
     key = _key(V, F, laplacian_kind, sigma)
     hit = _CACHE.get(key) if cache else None
+    if hit is None and cache:
+        hit = _disk_load(key)
+        if hit is not None:
+            _remember(key, hit)
     if hit is not None and hit.k >= k:
         _CACHE.move_to_end(key)
         return hit.truncated(k)
@@ -156,11 +216,16 @@ def compute_spectrum(
     evecs = _fix_signs(evecs[:, order])
     spec = Spectrum(evals, np.ascontiguousarray(evecs), mass, L, float(np.sqrt(area)), laplacian_kind)
     if cache:
-        _CACHE[key] = spec
-        _CACHE.move_to_end(key)
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
+        _remember(key, spec)
+        _disk_store(key, spec)
     return spec
+
+
+def _remember(key: str, spec: Spectrum) -> None:
+    _CACHE[key] = spec
+    _CACHE.move_to_end(key)
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
 
 
 def clear_cache() -> None:

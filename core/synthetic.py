@@ -22,7 +22,7 @@ from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -612,3 +612,23 @@ def make_collection(
         uncut.append(shape)
         kept.append(ids)
     return SyntheticCollection(shapes, uncut, kept)
+
+
+def ball_roi_faces(vertices: np.ndarray, faces: np.ndarray, center_vertex: int, area_fraction: float) -> np.ndarray:
+    """Face ids of the smallest edge-graph geodesic ball around ``center_vertex`` holding ``area_fraction`` of
+    the area (a face is in the ball when its farthest vertex is): the documented ROI rule of the demo and tests.
+
+    vertices (N, 3), faces (F, 3); returns (f,) int64 sorted face ids.
+    """
+    if not 0 < area_fraction <= 1:
+        raise SyntheticError(f"ball_roi_faces: area_fraction must lie in (0, 1], got {area_fraction}")
+    V, F = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    edges = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    lengths = np.linalg.norm(V[edges[:, 0]] - V[edges[:, 1]], axis=1)
+    graph = sp.coo_matrix((lengths, (edges[:, 0], edges[:, 1])), shape=(len(V), len(V))).tocsr()
+    dist = dijkstra(graph, directed=False, indices=int(center_vertex))
+    face_dist = dist[F].max(axis=1)
+    order = np.argsort(face_dist, kind="stable")
+    area = face_areas(V, F)[order]
+    n_faces = int(np.searchsorted(np.cumsum(area), area_fraction * area.sum())) + 1
+    return np.sort(order[: min(n_faces, len(F))]).astype(np.int64)

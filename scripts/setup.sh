@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create the dev environments (idempotent; fast when already set up).
-#   .venv      Python 3.11, numpy 1.26: requirements/core.txt + dev.txt (+ bench.txt with --bench)
+#   .venv      Python 3.11, numpy 1.26: requirements/core.txt + dev.txt + blender.txt (bpy 5.0.1, the Blender
+#              4.2-5.0 line) (+ bench.txt with --bench)
 #   .venv-np2  Python 3.11, numpy 2.x:  requirements/core-numpy2.txt + dev.txt (only with --numpy2)
 # An env is reinstalled only when the hash of its requirement files differs from its stamp.
 # Set PYTHON311 to use a particular interpreter.
@@ -61,7 +62,7 @@ setup_env() {
   echo "$want" >"$stamp"
 }
 
-main_reqs=(requirements/core.txt requirements/dev.txt)
+main_reqs=(requirements/core.txt requirements/dev.txt requirements/blender.txt)
 if ((with_bench)); then main_reqs+=(requirements/bench.txt); fi
 setup_env .venv "${main_reqs[@]}"
 

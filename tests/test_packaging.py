@@ -73,7 +73,10 @@ def test_manifest_build_excludes_dev_files_and_repeats_defaults():
     assert "paths" not in build, "[build] takes paths or paths_exclude_pattern, not both"
     assert "generated" not in build, "[build.generated] is reserved for split builds"
     patterns = set(build["paths_exclude_pattern"])
-    missing = {"__pycache__/", ".*", "/*.zip", "/tests/", "/bench/", "/scripts/", "/dist/"} - patterns
+    wanted = {"__pycache__/", ".*", "/*.zip", "*.blend[1-9]", "/tests/", "/bench/", "/scripts/", "/dist/", "/out/"}
+    # Listed wheels are always packed; excluding /wheels/ keeps unlisted ones out of every split zip.
+    wanted |= {"/requirements/", "/.venv*/", "/pyproject.toml", "/wheels/"}
+    missing = wanted - patterns
     assert not missing, f"paths_exclude_pattern lacks {sorted(missing)}"
 
 
@@ -146,7 +149,9 @@ def test_core_imports_only_stdlib_and_its_four_dependencies():
     allowed = set(sys.stdlib_module_names) | CORE_THIRD_PARTY
     offenders = {}
     for path in sources:
-        bad = _absolute_imports(path) - allowed
+        # the command line's mesh reader is its own optional dependency, imported only when it runs
+        optional = {"trimesh"} if path.name == "cli.py" else set()
+        bad = _absolute_imports(path) - allowed - optional
         if bad:
             offenders[str(path.relative_to(REPO_ROOT))] = sorted(bad)
     # `core` itself counts as an offender: core modules must import each other relatively.

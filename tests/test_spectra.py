@@ -12,7 +12,7 @@ import scipy.sparse.linalg as sla
 from scipy.spatial.transform import Rotation
 
 from core.mesh import MeshError, face_areas
-from core.spectra import clear_cache, compute_spectrum, laplacian
+from core.spectra import clear_cache, compute_spectrum, laplacian, set_disk_cache
 from core.synthetic import make_shape
 
 K = 20
@@ -161,6 +161,30 @@ def test_cache_does_not_serve_other_geometry_or_more_pairs(shape):
     assert more.k == K + 5
     np.testing.assert_allclose(more.evals[:K], base.evals, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(abs_overlap(more.truncated(K), base), 1.0, atol=1e-6)
+
+
+def test_disk_cache_serves_a_fresh_memory_cache_and_survives_a_corrupt_file(shape, spec, tmp_path):
+    V, F = shape
+    set_disk_cache(tmp_path)
+    try:
+        clear_cache()
+        first = compute_spectrum(V, F, K)
+        files = list(tmp_path.glob("*.npz"))
+        assert len(files) == 1
+        clear_cache()  # as in a new process: only the disk copy is left
+        loaded = compute_spectrum(V, F, K)
+        assert not np.shares_memory(loaded.evecs, first.evecs)
+        np.testing.assert_array_equal(loaded.evecs, first.evecs)
+        np.testing.assert_array_equal(loaded.evals, first.evals)
+        assert abs(loaded.stiffness - first.stiffness).max() == 0
+        assert loaded.scale == first.scale and loaded.laplacian == first.laplacian
+        files[0].write_bytes(b"not an npz")
+        clear_cache()
+        recomputed = compute_spectrum(V, F, K)
+        np.testing.assert_allclose(recomputed.evals, first.evals, rtol=1e-10, atol=1e-12)
+    finally:
+        set_disk_cache(None)
+        clear_cache()
 
 
 def test_uncached_recomputation_is_deterministic(shape, spec):
