@@ -33,6 +33,8 @@ class Settings:
       zoomout_step: growth of the basis per iteration.
       zoomout_samples: vertices (farthest-point samples) the iterations run on; 0 = all vertices.
         The final vertex map is always dense.
+      zoomout_k_init: basis size ZoomOut starts from when it refines given vertex maps
+        (refine_collection's initial_maps; dossier §18: 20).
     Partial shapes (match_pair(..., partial=True): a is the part, b the full shape)
       partial_init: "fspm" (paper) or "descriptor_nn" (SHOT nearest neighbours + partial ZoomOut; also the
         automatic fallback, with a warning, when FSPM fails its sanity check).
@@ -44,6 +46,21 @@ class Settings:
       partial_iters: its iterations n_ZM (paper: 5).
       partial_k_init: its starting partial size (None: min(20, r / 2)).
       partial_part_eigs: eigenpairs computed on the part (must exceed the estimated rank).
+    Groupwise step (core.refine_collection, paper Alg. 2; dossier §11-§15)
+      roi_transfer: "pointwise" (u_i = u_0 o T_i0, default) or "functional" (low-pass through C_0i): how the
+        reference ROI is carried to each shape before the localized harmonics are built on it.
+      cclb_k, cclb_m: size K of the global functional maps C^MH and of the latent basis M (paper: M = 30).
+      lmh_k, lmh_m: number K' of localized manifold harmonics per shape and M' of local latent vectors
+        (paper: K' = 20, M' = 6-10).
+      lmh_mode: "auto" (per shape, the smallest locality weight whose harmonics keep on average at least
+        lmh_mass_target of their mass inside the ROI; beyond the paper), "relative" (mu = lmh_mu * lam_K,
+        eta = lmh_eta * lam_K on the unit-area shape) or "absolute" (the paper's Table 1 values, in the
+        user's units: mu and eta have units 1/area).
+      lmh_mu, lmh_eta: locality and orthogonality weights, read as lmh_mode says ("auto" uses lmh_eta as in
+        "relative" and searches mu).
+      lmh_mass_target: mean ROI mass fraction the "auto" mode aims for.
+      cycle_weights: CCLB edge weights, "icsm" (cycle-consistency, correct composition order) or "adjacency".
+      latent_beta: weight of the local (LMH) block against the global block in the pointwise recovery.
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """
@@ -64,6 +81,7 @@ class Settings:
     zoomout_k_final: int = 100
     zoomout_step: int = 5
     zoomout_samples: int = 1500
+    zoomout_k_init: int = 20
     partial_init: str = "fspm"
     shot_radius_rel: float = 0.12
     shot_bins: int = 16
@@ -73,6 +91,17 @@ class Settings:
     partial_iters: int = 5
     partial_k_init: int | None = None
     partial_part_eigs: int = 100
+    roi_transfer: str = "pointwise"
+    cclb_k: int = 40
+    cclb_m: int = 30
+    lmh_k: int = 20
+    lmh_m: int = 10
+    lmh_mode: str = "auto"
+    lmh_mu: float = 30.0
+    lmh_eta: float = 1e4
+    lmh_mass_target: float = 0.95
+    cycle_weights: str = "icsm"
+    latent_beta: float = 1.0
     seed: int = 0
 
     def __post_init__(self):
@@ -83,6 +112,9 @@ class Settings:
             "lap_mask": ("resolvent", "standard"),
             "partial_init": ("fspm", "descriptor_nn"),
             "inversion_fill": ("random", "nearest"),
+            "roi_transfer": ("pointwise", "functional"),
+            "lmh_mode": ("auto", "relative", "absolute"),
+            "cycle_weights": ("icsm", "adjacency"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -91,24 +123,39 @@ class Settings:
             "fit_k",
             "zoomout_k_final",
             "zoomout_step",
+            "zoomout_k_init",
             "descriptor_energies",
             "descriptor_step",
             "shot_bins",
             "partial_k_full",
             "partial_iters",
             "partial_part_eigs",
+            "cclb_k",
+            "cclb_m",
+            "lmh_k",
+            "lmh_m",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings.{name} must be >= 1, got {getattr(self, name)}")
-        if self.zoomout_k_final < self.fit_k:
-            raise ValueError(f"Settings.zoomout_k_final ({self.zoomout_k_final}) must be >= fit_k ({self.fit_k})")
+        if self.zoomout_k_final < max(self.fit_k, self.zoomout_k_init):
+            raise ValueError(
+                f"Settings.zoomout_k_final ({self.zoomout_k_final}) must be >= fit_k ({self.fit_k}) and "
+                f"zoomout_k_init ({self.zoomout_k_init})"
+            )
         if self.zoomout_samples < 0 or 0 < self.zoomout_samples <= self.zoomout_k_final:
             raise ValueError(
                 f"Settings.zoomout_samples must be 0 (all vertices) or more than zoomout_k_final "
                 f"({self.zoomout_k_final}): least squares on fewer samples than basis functions is underdetermined; "
                 f"got {self.zoomout_samples}"
             )
-        for name in ("w_descr", "w_lap", "w_dcomm", "w_orient"):
+        if self.cclb_m > self.cclb_k or self.lmh_m > self.lmh_k:
+            raise ValueError(
+                f"Settings: latent sizes cannot exceed their bases (cclb_m {self.cclb_m} <= cclb_k {self.cclb_k}, "
+                f"lmh_m {self.lmh_m} <= lmh_k {self.lmh_k})"
+            )
+        if not 0 < self.lmh_mass_target < 1:
+            raise ValueError(f"Settings.lmh_mass_target must lie in (0, 1), got {self.lmh_mass_target}")
+        for name in ("w_descr", "w_lap", "w_dcomm", "w_orient", "lmh_mu", "lmh_eta", "latent_beta"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"Settings.{name} must be a finite weight >= 0, got {value}")
@@ -116,7 +163,7 @@ class Settings:
     @property
     def n_eigs(self) -> int:
         """Eigenpairs each shape needs."""
-        return max(self.fit_k, self.zoomout_k_final, self.descriptor_k or 0)
+        return max(self.fit_k, self.zoomout_k_final, self.descriptor_k or 0, self.cclb_k)
 
     def as_dict(self) -> dict:
         return asdict(self)

@@ -1,0 +1,540 @@
+"""Groupwise refinement of a collection with a region-of-interest focus: the seed paper's Algorithm 2.
+
+``refine_collection`` runs the whole chain on a reference (shape 0, full, with the user's ROI) and its
+instances: spectra -> pairwise maps on the network of paper Fig. 2 (or on the user's own initial maps)
+-> ROI transfer -> localized manifold harmonics on every shape -> global and local functional maps ->
+a consistent latent basis (CCLB) for each network -> vertex maps from the concatenated latent
+embeddings (paper Eq. 7). Every vertex map follows the API's rule: ``(i, j)`` is from shape i to shape j
+and ``vertex_map(i, j)[q]`` is the vertex of shape j matched to vertex q of shape i.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cclb import consistent_latent_basis, latent_embedding, latent_p2p
+from .lmh import LocalHarmonics, auto_localized_harmonics, lmh_weights, localized_harmonics
+from .maps import fm_from_p2p, invert_p2p
+from .mesh import face_areas
+from .pairwise import match_pair, prepare_shape, zoomout_samples
+from .partial import bidirectional_partial_zoomout, covered_vertices
+from .settings import Settings
+from .spectra import Spectrum
+from .zoomout import zoomout
+
+STAGES = ("initial", "pairwise", "groupwise", "roi")
+
+
+class Cancelled(Exception):
+    """Raised by a progress callback to stop refine_collection; nothing is returned."""
+
+
+class RoiError(ValueError):
+    """Invalid region of interest; the message names the shape and the problem."""
+
+
+@dataclass
+class _Shape:
+    """One validated shape in the groupwise step's common units.
+
+    In a partial collection every shape is expressed in the units of the unit-area reference (its
+    spectrum rescaled by ``ratio`` = area_i / area_0), so functional maps between parts and the full shape
+    keep their slanted, norm-preserving structure; in a full collection ``ratio`` is 1 (unit area each).
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    spectrum: Spectrum
+    ratio: float
+
+    @property
+    def n(self) -> int:
+        return len(self.vertices)
+
+    def basis(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(evals (k,), evecs (N, k), mass (N,)) in the common units."""
+        s = self.spectrum
+        return s.evals[:k] / self.ratio, s.evecs[:, :k] / np.sqrt(self.ratio), s.mass * self.ratio
+
+
+@dataclass
+class CollectionResult:
+    """Vertex maps of every stage, the ROI on every shape and diagnostics.
+
+    vertex_map(i, j, stage) -> (N_i,) int64 vertex ids on shape j. Stages: "initial" (the automatic or the
+    user's initial maps), "pairwise" (ZoomOut or Bidirectional Partial ZoomOut of each edge), "groupwise"
+    (CCLB on the global harmonics only, Huang et al. 2019) and "roi" (global and localized: the paper's
+    method). "initial" and "pairwise" answer the network's edges and every pair with the reference on one
+    side (composed along the network's shortest path where no edge joins them); "groupwise" and "roi"
+    answer every pair.
+    roi_mask(i) (N_i,) bool: the ROI on shape i that its localized harmonics were built on.
+    roi_function(i) (N_i,) float in [0, 1]: the functional (low-pass) transfer of the reference's ROI.
+    covered(i) (N_0,) bool or None: in a partial collection, the reference vertices with a counterpart on
+    shape i.
+    diagnostics: timings per stage, warnings, per-shape ROI area in the user's units, the LMH weights and
+    their ROI mass, CCLB weights, cycle costs and latent column norms.
+    """
+
+    names: list[str]
+    edges: list[tuple[int, int]]
+    diagnostics: dict
+    _maps: dict[str, dict[tuple[int, int], np.ndarray]]
+    _roi_masks: list[np.ndarray]
+    _roi_functions: list[np.ndarray]
+    _covered: list[np.ndarray | None]
+    _embeddings: dict[str, list[np.ndarray]]
+    _paths: dict[tuple[int, int], list[int]] = field(default_factory=dict)
+
+    @property
+    def n_shapes(self) -> int:
+        return len(self.names)
+
+    def _check_shape(self, i) -> int:
+        if not isinstance(i, (int, np.integer)) or not 0 <= i < self.n_shapes:
+            raise IndexError(f"shape index must be an integer in [0, {self.n_shapes}), got {i!r}")
+        return int(i)
+
+    def vertex_map(self, i: int, j: int, stage: str = "roi") -> np.ndarray:
+        """(N_i,) int64: the vertex of shape j matched to each vertex of shape i at ``stage``."""
+        i, j = self._check_shape(i), self._check_shape(j)
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+        maps = self._maps[stage]
+        if (i, j) in maps:
+            return maps[(i, j)]
+        if i == j:
+            return np.arange(len(self._roi_masks[i]), dtype=np.int64)
+        if stage in self._embeddings:
+            emb = self._embeddings[stage]
+            maps[(i, j)] = latent_p2p(emb[i], emb[j])
+            return maps[(i, j)]
+        if 0 not in (i, j):
+            raise ValueError(
+                f"stage {stage!r} answers the network's edges and pairs with the reference only; "
+                f"({self.names[i]} -> {self.names[j]}) is neither: use 'groupwise' or 'roi'"
+            )
+        path = self._paths[(i, j)]
+        image = np.arange(len(self._roi_masks[i]), dtype=np.int64)
+        for a, b in zip(path[:-1], path[1:], strict=True):
+            image = maps[(a, b)][image]
+        maps[(i, j)] = image
+        return image
+
+    def roi_mask(self, i: int) -> np.ndarray:
+        return self._roi_masks[self._check_shape(i)]
+
+    def roi_function(self, i: int) -> np.ndarray:
+        return self._roi_functions[self._check_shape(i)]
+
+    def covered(self, i: int) -> np.ndarray | None:
+        return self._covered[self._check_shape(i)]
+
+
+def refine_collection(
+    shapes,
+    roi_faces,
+    *,
+    partial: bool = False,
+    initial_maps: dict | None = None,
+    settings: Settings | None = None,
+    progress=None,
+    names=None,
+) -> CollectionResult:
+    """Refine dense correspondences across a collection, most accurately on the reference's ROI.
+
+    shapes : list of (vertices (N_i, 3), faces (F_i, 3)); shapes[0] is the reference (full). With
+      ``partial=True`` the instances may be partial scans, all in the reference's length unit.
+    roi_faces : (f,) int face ids on shapes[0].
+    initial_maps : optional {(i, j): (N_i,) int vertex ids on shape j}; replaces the automatic initial maps,
+      and its keys define the network (a connected graph containing the reference).
+    progress : optional callable(fraction in [0, 1], message); raising Cancelled inside it stops the run.
+    names : optional list of shape names for messages (default "shape 0 (reference)", "shape 1", ...).
+    Returns a CollectionResult.
+    """
+    settings = settings or Settings()
+    report = _Progress(progress)
+    if not isinstance(shapes, (list, tuple)) or len(shapes) < 2:
+        raise ValueError("refine_collection needs a list of at least two (vertices, faces) shapes: a reference "
+                         "and one instance")
+    n = len(shapes)
+    names = _shape_names(names, n)
+    timings: dict[str, float] = {}
+    warnings: list[str] = []
+
+    t = time.perf_counter()
+    prepared = []
+    for i, shape in enumerate(shapes):
+        report(0.15 * i / n, f"spectrum of {names[i]}")
+        n_eigs = settings.partial_part_eigs if partial and i > 0 else settings.n_eigs
+        V, F, rep, spec = prepare_shape(shape, names[i], settings, max(n_eigs, settings.n_eigs))
+        warnings.extend(rep.warnings)
+        prepared.append((V, F, spec))
+    area_0 = prepared[0][2].scale ** 2
+    members = [
+        _Shape(names[i], V, F, spec, (spec.scale**2 / area_0) if partial else 1.0)
+        for i, (V, F, spec) in enumerate(prepared)
+    ]
+    roi_0 = _reference_roi(roi_faces, members[0])
+    timings["spectra"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    if initial_maps is None:
+        edges = network_edges(n)
+        initial, refined, covered = _match_network(members, shapes, edges, partial, settings, report, warnings)
+    else:
+        initial = _check_initial_maps(initial_maps, members)
+        edges = sorted(initial)
+        refined, covered = _refine_given(initial, members, partial, settings, report)
+    timings["pairwise"] = time.perf_counter() - t
+    paths = _reference_paths(edges, n)
+
+    t = time.perf_counter()
+    report(0.75, "ROI transfer")
+    to_ref = {i: _compose(refined, paths[(i, 0)], members[i].n) for i in range(1, n)}
+    roi_functions = [roi_0.astype(np.float64)] + [
+        _functional_transfer(roi_0, members[0], members[i], to_ref[i], settings.cclb_k) for i in range(1, n)
+    ]
+    roi_masks = [roi_0]
+    for i in range(1, n):
+        pointwise = roi_0[to_ref[i]]
+        mask = pointwise if settings.roi_transfer == "pointwise" else roi_functions[i] >= 0.5
+        if not mask.any() and roi_functions[i].max() >= 0.5:
+            warnings.append(f"{names[i]}: the pointwise ROI transfer is empty; used the functional transfer")
+            mask = roi_functions[i] >= 0.5
+        roi_masks.append(mask)
+    timings["roi_transfer"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    local: list[LocalHarmonics | None] = []
+    shape_diag = []
+    for i, member in enumerate(members):
+        report(0.78 + 0.1 * i / n, f"localized harmonics on {names[i]}")
+        harmonics, info = _local_harmonics(member, roi_masks[i], settings)
+        warnings.extend(info.pop("warnings"))
+        local.append(harmonics)
+        info["roi_area"] = float(face_areas(member.vertices, member.faces)[_faces_inside(member.faces, roi_masks[i])]
+                                 .sum())
+        info["roi_vertices"] = int(roi_masks[i].sum())
+        shape_diag.append(info)
+    timings["lmh"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    report(0.9, "consistent latent bases")
+    k = settings.cclb_k
+    bases = [m.basis(k) for m in members]
+    fms_global = _functional_maps(refined, [b[1] for b in bases], [b[2] for b in bases])
+    global_cclb = consistent_latent_basis(fms_global, [b[0] for b in bases], settings.cclb_m,
+                                          weights=settings.cycle_weights)
+    emb_global = [latent_embedding(b[1], y) for b, y in zip(bases, global_cclb.Y, strict=True)]
+    with_roi = [i for i in range(n) if local[i] is not None]
+    local_edges = {e: p for e, p in refined.items() if e[0] in with_roi and e[1] in with_roi}
+    emb_roi, local_cclb = _local_embeddings(members, local, with_roi, local_edges, emb_global, settings, warnings)
+    timings["cclb"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    maps = {"initial": dict(initial), "pairwise": dict(refined), "groupwise": {}, "roi": {}}
+    for count, (i, j) in enumerate(edges):
+        report(0.93 + 0.07 * count / len(edges), f"latent vertex maps {names[i]} -> {names[j]}")
+        maps["groupwise"][(i, j)] = latent_p2p(emb_global[i], emb_global[j])
+        maps["roi"][(i, j)] = latent_p2p(emb_roi[i], emb_roi[j])
+    timings["recovery"] = time.perf_counter() - t
+    report(1.0, "done")
+
+    diagnostics = {
+        "timings": timings,
+        "warnings": warnings,
+        "shapes": shape_diag,
+        "global_cclb": _cclb_diagnostics(global_cclb),
+        "local_cclb": None if local_cclb is None else _cclb_diagnostics(local_cclb),
+        "settings": settings.as_dict(),
+    }
+    return CollectionResult(
+        names=names,
+        edges=edges,
+        diagnostics=diagnostics,
+        _maps=maps,
+        _roi_masks=roi_masks,
+        _roi_functions=roi_functions,
+        _covered=[None] + [covered.get(i) for i in range(1, n)],
+        _embeddings={"groupwise": emb_global, "roi": emb_roi},
+        _paths=paths,
+    )
+
+
+class _Progress:
+    """Calls the user's progress callback; a Cancelled it raises propagates untouched."""
+
+    def __init__(self, callback):
+        if callback is not None and not callable(callback):
+            raise TypeError(f"progress must be callable(fraction, message), got {type(callback).__name__}")
+        self.callback = callback
+
+    def __call__(self, fraction: float, message: str) -> None:
+        if self.callback is not None:
+            self.callback(float(min(max(fraction, 0.0), 1.0)), message)
+
+
+def _shape_names(names, n: int) -> list[str]:
+    if names is None:
+        return ["shape 0 (reference)"] + [f"shape {i}" for i in range(1, n)]
+    names = [str(x) for x in names]
+    if len(names) != n:
+        raise ValueError(f"names: expected {n} names, one per shape, got {len(names)}")
+    return names
+
+
+def network_edges(n: int) -> list[tuple[int, int]]:
+    """The network of paper Fig. 2 as directed vertex-map edges: reference <-> every instance and
+    consecutive instances, both directions."""
+    star = [(0, i) for i in range(1, n)] + [(i, 0) for i in range(1, n)]
+    chain = [(i, i + 1) for i in range(1, n - 1)] + [(i + 1, i) for i in range(1, n - 1)]
+    return sorted(star + chain)
+
+
+def _reference_roi(roi_faces, reference: _Shape) -> np.ndarray:
+    """(N_0,) bool: vertices of the reference on at least one ROI face."""
+    faces = np.asarray(roi_faces)
+    if faces.ndim != 1 or (faces.size and not np.issubdtype(faces.dtype, np.integer)):
+        raise RoiError(f"{reference.name}: roi_faces must be a 1-D array of face indices, got shape {faces.shape}")
+    if faces.size == 0:
+        raise RoiError(f"{reference.name}: the ROI is empty (no face selected)")
+    n_faces = len(reference.faces)
+    if faces.min() < 0 or faces.max() >= n_faces:
+        raise RoiError(f"{reference.name}: ROI face ids must lie in [0, {n_faces}), got {faces.min()}..{faces.max()}")
+    mask = np.zeros(reference.n, dtype=bool)
+    mask[reference.faces[faces].ravel()] = True
+    return mask
+
+
+def _faces_inside(faces: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    return mask[faces].all(axis=1)
+
+
+def _match_network(members, shapes, edges, partial, settings, report, warnings):
+    """Initial and refined vertex maps on every edge with match_pair, one call per unordered pair.
+
+    Partial collections follow the paper: the reference is full, and of two consecutive instances S_i
+    counts as full and S_{i+1} as the part.
+    """
+    pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})
+    initial, refined, covered = {}, {}, {}
+    for count, (i, j) in enumerate(pairs):
+        report(0.15 + 0.6 * count / len(pairs), f"pairwise maps {members[j].name} <-> {members[i].name}")
+        # a = j (the part when partial), b = i
+        pm = match_pair(shapes[j], shapes[i], settings=settings, partial=partial, names=(members[j].name,
+                                                                                            members[i].name))
+        warnings.extend(w for w in pm.warnings if w not in warnings)
+        initial[(j, i)], initial[(i, j)] = pm.initial_ab, pm.initial_ba
+        refined[(j, i)], refined[(i, j)] = pm.refined_ab, pm.refined_ba
+        if partial and i == 0:
+            covered[j] = pm.covered_b
+    return initial, refined, covered
+
+
+def _check_initial_maps(initial_maps, members) -> dict[tuple[int, int], np.ndarray]:
+    n = len(members)
+    if not isinstance(initial_maps, dict) or not initial_maps:
+        raise ValueError("initial_maps must be a non-empty dict {(i, j): vertex ids on shape j, one per vertex of i}")
+    out = {}
+    for key, value in initial_maps.items():
+        if not (isinstance(key, tuple) and len(key) == 2 and all(isinstance(x, (int, np.integer)) for x in key)):
+            raise ValueError(f"initial_maps: keys must be (i, j) shape index pairs, got {key!r}")
+        i, j = int(key[0]), int(key[1])
+        if not (0 <= i < n and 0 <= j < n) or i == j:
+            raise ValueError(f"initial_maps: key {key} must name two different shapes in [0, {n})")
+        p2p = np.asarray(value)
+        if p2p.shape != (members[i].n,) or not np.issubdtype(p2p.dtype, np.integer):
+            raise ValueError(
+                f"initial_maps[{key}]: expected ({members[i].n},) integers (a vertex of {members[j].name} for each "
+                f"vertex of {members[i].name}), got {p2p.dtype} {p2p.shape}"
+            )
+        if p2p.min() < 0 or p2p.max() >= members[j].n:
+            raise ValueError(f"initial_maps[{key}]: vertex ids must lie in [0, {members[j].n}) ({members[j].name})")
+        out[(i, j)] = p2p.astype(np.int64)
+    reached = _reachable(list(out), n, 0)
+    if len(reached) < n:
+        missing = [members[i].name for i in range(n) if i not in reached]
+        raise ValueError(f"initial_maps: the network does not connect {', '.join(missing)} to the reference")
+    return out
+
+
+def _refine_given(initial, members, partial, settings, report):
+    """Pairwise refinement of the user's maps: ZoomOut per edge (full shapes) or Bidirectional Partial
+    ZoomOut per pair (partial: the smaller shape is the part; a missing direction is the inversion)."""
+    refined, covered = {}, {}
+    if not partial:
+        k0, k_final = settings.zoomout_k_init, settings.zoomout_k_final
+        samples = [zoomout_samples(m.vertices, settings) for m in members]
+        for count, (i, j) in enumerate(sorted(initial)):
+            report(0.15 + 0.6 * count / len(initial), f"ZoomOut {members[i].name} -> {members[j].name}")
+            spec_i, spec_j = members[i].spectrum, members[j].spectrum
+            fm_ji = fm_from_p2p(initial[(i, j)], spec_j.evecs[:, :k0], spec_i.evecs[:, :k0], spec_i.mass)
+            # zoomout runs dense unless both shapes are subsampled
+            refined[(i, j)] = zoomout(fm_ji, spec_j.evecs, spec_i.evecs, spec_i.mass, k_final=k_final,
+                                      step=settings.zoomout_step, samples_1=samples[j], samples_2=samples[i])[1]
+        return refined, covered
+    pairs = sorted({(min(i, j), max(i, j)) for i, j in initial})
+    for count, (a, b) in enumerate(pairs):
+        m, f = (a, b) if members[a].spectrum.scale < members[b].spectrum.scale else (b, a)
+        report(0.15 + 0.6 * count / len(pairs), f"partial ZoomOut {members[m].name} <-> {members[f].name}")
+        p2p_mf = initial.get((m, f))
+        p2p_fm = initial.get((f, m))
+        if p2p_mf is None:
+            p2p_mf = invert_p2p(p2p_fm, members[m].n, fill=settings.inversion_fill, seed=settings.seed)[0]
+        if p2p_fm is None:
+            p2p_fm = invert_p2p(p2p_mf, members[f].n, fill=settings.inversion_fill,
+                                vertices_i=members[f].vertices, seed=settings.seed)[0]
+        result = bidirectional_partial_zoomout(p2p_mf, p2p_fm, members[m].spectrum, members[f].spectrum,
+                                               k_full=settings.partial_k_full, n_iter=settings.partial_iters,
+                                               k_init=settings.partial_k_init)
+        refined[(m, f)], refined[(f, m)] = result.p2p_mn, result.p2p_nm
+        if f == 0:
+            covered[m] = covered_vertices(result.p2p_mn, result.p2p_nm, members[0].vertices, members[0].faces)
+    return refined, covered
+
+
+def _reachable(edges, n: int, start: int) -> set[int]:
+    """Shapes joined to ``start`` when edges are taken in either direction (the network's connectivity)."""
+    adjacent = {i: set() for i in range(n)}
+    for i, j in edges:
+        adjacent[i].add(j)
+        adjacent[j].add(i)
+    seen, todo = {start}, [start]
+    while todo:
+        for j in adjacent[todo.pop()] - seen:
+            seen.add(j)
+            todo.append(j)
+    return seen
+
+
+def _reference_paths(edges, n: int) -> dict[tuple[int, int], list[int]]:
+    """Shortest directed paths i -> 0 and 0 -> i through the network's vertex maps (breadth first)."""
+    forward = {i: [] for i in range(n)}
+    backward = {i: [] for i in range(n)}
+    for i, j in edges:
+        forward[i].append(j)
+        backward[j].append(i)
+    paths = {}
+    for start, adjacent, to_key in ((0, forward, lambda i: (0, i)), (0, backward, lambda i: (i, 0))):
+        parent = {start: None}
+        queue = deque([start])
+        while queue:
+            a = queue.popleft()
+            for b in sorted(adjacent[a]):
+                if b not in parent:
+                    parent[b] = a
+                    queue.append(b)
+        for i in range(1, n):
+            if i not in parent:
+                raise ValueError(f"the network has no directed path between shape {i} and the reference")
+            chain = [i]
+            while chain[-1] != start:
+                chain.append(parent[chain[-1]])
+            # forward search: chain runs i <- ... <- 0, the path 0 -> i is its reverse
+            paths[to_key(i)] = chain[::-1] if adjacent is forward else chain
+    return paths
+
+
+def _compose(maps, path: list[int], n_start: int) -> np.ndarray:
+    image = np.arange(n_start, dtype=np.int64)
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        image = maps[(a, b)][image]
+    return image
+
+
+def _functional_transfer(roi_0, reference: _Shape, member: _Shape, p2p_i0: np.ndarray, k: int) -> np.ndarray:
+    """(N_i,) u_i = Phi_i C_0i Phi_0^T A_0 u_0 clipped to [0, 1], with C_0i pulled back by p2p_i0 (dossier §11)."""
+    _, phi_0, mass_0 = reference.basis(k)
+    _, phi_i, mass_i = member.basis(k)
+    fm_0i = fm_from_p2p(p2p_i0, phi_0, phi_i, mass_i)
+    return np.clip(phi_i @ (fm_0i @ (phi_0.T @ (mass_0 * roi_0))), 0.0, 1.0)
+
+
+def _local_harmonics(member: _Shape, roi: np.ndarray, settings: Settings) -> tuple[LocalHarmonics | None, dict]:
+    """Localized harmonics on one shape's ROI in the settings' parameter form, and what to report."""
+    if not roi.any():
+        return None, {"warnings": [f"{member.name}: the ROI falls outside this shape (no ROI vertex): its "
+                                   "localized block is left empty"], "lmh": None}
+    spec = member.spectrum
+    k = settings.cclb_k
+    u = roi.astype(np.float64)
+    if settings.lmh_mode == "auto":
+        harmonics = auto_localized_harmonics(spec.stiffness, spec.mass, spec.evecs[:, :k], spec.evals[:k], u,
+                                             settings.lmh_k, mass_target=settings.lmh_mass_target,
+                                             eta_rel=settings.lmh_eta, name=member.name)
+    else:
+        mu, eta = lmh_weights(settings.lmh_mode, settings.lmh_mu, settings.lmh_eta, evals_global=spec.evals[:k],
+                              area=spec.scale**2)
+        harmonics = localized_harmonics(spec.stiffness, spec.mass, spec.evecs[:, :k], u, settings.lmh_k, mu, eta,
+                                        name=member.name)
+    area = spec.scale**2
+    info = {
+        "warnings": list(getattr(harmonics, "warnings", [])),
+        "lmh": {
+            "k": int(harmonics.evecs.shape[1]),
+            # unit-area weights and the paper's absolute form (user units, 1/area)
+            "mu": float(harmonics.mu),
+            "eta": float(harmonics.eta),
+            "mu_absolute": float(harmonics.mu / area),
+            "eta_absolute": float(harmonics.eta / area),
+            "mean_roi_mass": float(np.mean(harmonics.roi_mass)),
+            "ortho_residual": float(harmonics.ortho_residual),
+        },
+    }
+    return harmonics, info
+
+
+def _functional_maps(vertex_maps, evecs, masses) -> dict[tuple[int, int], np.ndarray]:
+    """{(j, i): C_ji} from the vertex maps {(i, j): p2p_ij}: C_ji = Phi_i^T A_i Phi_j[p2p_ij] (dossier §0.1)."""
+    return {(j, i): fm_from_p2p(p2p_ij, evecs[j], evecs[i], masses[i]) for (i, j), p2p_ij in vertex_maps.items()}
+
+
+def _local_embeddings(members, local, with_roi, local_edges, emb_global, settings, warnings):
+    """([Phi_i Y_i, beta Psi_i Z_i] per shape, the local CCLB): shapes without ROI get a zero local block
+    (all of them lies outside the ROI); with fewer than two ROI shapes the local block is dropped."""
+    if len(with_roi) < 2 or not local_edges:
+        warnings.append("fewer than two shapes hold the ROI: the 'roi' stage equals 'groupwise'")
+        return emb_global, None
+    index = {i: a for a, i in enumerate(with_roi)}
+    psi, nus = {}, {}
+    for i in with_roi:
+        ratio = members[i].ratio
+        psi[i] = local[i].evecs / np.sqrt(ratio)
+        nus[i] = local[i].evals / ratio
+    k_local = min(p.shape[1] for p in psi.values())
+    m_local = min(settings.lmh_m, k_local)
+    masses = {i: members[i].spectrum.mass * members[i].ratio for i in with_roi}
+    fms = {
+        (index[j], index[i]): fm_from_p2p(p2p, psi[j][:, :k_local], psi[i][:, :k_local], masses[i])
+        for (i, j), p2p in local_edges.items()
+    }
+    cclb = consistent_latent_basis(fms, [nus[i][:k_local] for i in with_roi], m_local,
+                                   weights=settings.cycle_weights)
+    out = []
+    for i, emb in enumerate(emb_global):
+        if i in index:
+            block = latent_embedding(psi[i][:, :k_local], cclb.Y[index[i]])
+        else:
+            block = np.zeros((len(emb), m_local))
+        out.append(np.hstack([emb, settings.latent_beta * block]))
+    return out, cclb
+
+
+def _cclb_diagnostics(cclb) -> dict:
+    norms = np.asarray(cclb.column_norms)
+    return {
+        "nu": np.asarray(cclb.nu).tolist(),
+        "W_evals": np.asarray(cclb.W_evals).tolist(),
+        "column_norm_min": norms.min(axis=0).tolist(),
+        "column_norm_max": norms.max(axis=0).tolist(),
+        "weights": {f"{i}->{j}": float(w) for (i, j), w in cclb.weights.items()},
+        "cycle_costs": {"->".join(map(str, c)): float(v) for c, v in cclb.cycle_costs.items()},
+    }
+
+
+__all__ = ["Cancelled", "CollectionResult", "RoiError", "STAGES", "network_edges", "refine_collection"]

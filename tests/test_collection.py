@@ -1,0 +1,196 @@
+"""Groupwise refinement with an ROI focus (core.refine_collection, paper Alg. 2).
+
+Checked against ground truth of generated collections and against exact invariants: a perfectly consistent
+network gives the true maps at every stage, the ROI transfer is exact on it, map lengths and directions
+follow the API rule, progress and cancellation behave, and bad input is refused with a clear message.
+"""
+
+import numpy as np
+import pytest
+
+import core
+from core.collection import Cancelled, RoiError, network_edges, refine_collection
+from core.evaluate import cycle_error, mean_geodesic_error
+from core.settings import Settings
+from core.synthetic import ball_roi_faces, make_collection, make_shape
+
+# small bases keep the file fast; the structure of the computation is the same as with the defaults
+FAST = Settings(fit_k=30, zoomout_k_final=50, cclb_k=30, cclb_m=20, lmh_k=10, lmh_m=6, zoomout_samples=0,
+                partial_k_full=40, partial_part_eigs=60)
+
+
+def roi_of(shape, fraction=0.08, limb="arm_l"):
+    return ball_roi_faces(shape.vertices, shape.faces, shape.landmarks[limb], fraction)
+
+
+@pytest.fixture(scope="module")
+def collection():
+    return make_collection(4, 1200, seed=3, deform=0.4)
+
+
+@pytest.fixture(scope="module")
+def result(collection):
+    shapes = [(s.vertices, s.faces) for s in collection.shapes]
+    calls = []
+    res = refine_collection(shapes, roi_of(collection.shapes[0]), settings=FAST,
+                            progress=lambda f, m: calls.append((f, m)))
+    return res, calls
+
+
+def test_network_is_star_plus_chain_in_both_directions():
+    edges = network_edges(5)
+    assert len(edges) == 2 * 4 + 2 * 3 and len(set(edges)) == len(edges)
+    for i in range(1, 5):
+        assert (0, i) in edges and (i, 0) in edges
+    for i in range(1, 4):
+        assert (i, i + 1) in edges and (i + 1, i) in edges
+    assert (1, 3) not in edges
+
+
+def test_maps_have_the_documented_lengths_and_ranges_at_every_stage(collection, result):
+    res, _ = result
+    sizes = [len(s.vertices) for s in collection.shapes]
+    assert res.n_shapes == 4 and sorted(res.edges) == network_edges(4)
+    for stage in core.collection.STAGES:
+        for i in range(4):
+            for j in range(4):
+                if stage in ("initial", "pairwise") and i != j and 0 not in (i, j) and (i, j) not in res.edges:
+                    with pytest.raises(ValueError, match="groupwise"):
+                        res.vertex_map(i, j, stage)
+                    continue
+                p2p = res.vertex_map(i, j, stage)
+                assert p2p.shape == (sizes[i],) and p2p.dtype == np.int64
+                assert p2p.min() >= 0 and p2p.max() < sizes[j]
+    np.testing.assert_array_equal(res.vertex_map(2, 2), np.arange(sizes[2]))
+
+
+def test_roi_stage_is_most_accurate_on_the_roi_and_refinement_helps(collection, result):
+    res, _ = result
+    errors = {stage: [] for stage in core.collection.STAGES}
+    for i in range(1, 4):
+        truth = collection.truth(i, 0)
+        ref = collection.shapes[0]
+        roi_rows = res.roi_mask(i)
+        assert roi_rows.any()
+        for stage in errors:
+            errors[stage].append(
+                mean_geodesic_error(ref.vertices, ref.faces, res.vertex_map(i, 0, stage), truth, mask=roi_rows)
+            )
+    mean = {stage: float(np.mean(v)) for stage, v in errors.items()}
+    assert mean["pairwise"] < mean["initial"]
+    assert mean["roi"] < mean["groupwise"], mean
+    assert mean["roi"] < 0.05, mean
+
+
+def test_transferred_roi_matches_the_true_roi(collection, result):
+    res, _ = result
+    roi_0 = res.roi_mask(0)
+    assert roi_0.sum() > 0
+    for i in range(1, 4):
+        true_roi = roi_0[collection.truth(i, 0)]
+        mask = res.roi_mask(i)
+        iou = (mask & true_roi).sum() / (mask | true_roi).sum()
+        assert iou > 0.7, (i, iou)
+        u = res.roi_function(i)
+        assert u.min() >= 0 and u.max() <= 1
+        # the low-pass transfer is high inside the true ROI and low far from it
+        assert u[true_roi].mean() > 0.5 > u[~true_roi].mean()
+
+
+def test_diagnostics_report_lmh_weights_roi_area_and_timings(collection, result):
+    res, _ = result
+    diag = res.diagnostics
+    assert set(diag["timings"]) >= {"spectra", "pairwise", "lmh", "cclb", "recovery"}
+    ref = collection.shapes[0]
+    roi = roi_of(ref)
+    area = core.mesh.face_areas(ref.vertices, ref.faces)
+    assert diag["shapes"][0]["roi_area"] == pytest.approx(area[roi].sum(), rel=0.05)
+    for info in diag["shapes"]:
+        assert info["lmh"]["mean_roi_mass"] >= FAST.lmh_mass_target - 1e-9
+        assert info["lmh"]["ortho_residual"] <= 1e-3
+        assert info["lmh"]["mu"] > 0
+    norms = np.asarray(diag["global_cclb"]["column_norm_max"])
+    assert norms.shape == (FAST.cclb_m,)
+
+
+def test_progress_is_monotone_within_unit_interval_and_ends_at_one(result):
+    _, calls = result
+    fractions = [f for f, _ in calls]
+    assert fractions[-1] == 1.0 and all(0 <= f <= 1 for f in fractions)
+    assert all(b >= a for a, b in zip(fractions, fractions[1:], strict=False))
+    assert all(isinstance(m, str) and m for _, m in calls)
+
+
+def test_cancel_from_the_progress_callback_stops_the_run(collection):
+    shapes = [(s.vertices, s.faces) for s in collection.shapes[:3]]
+    seen = []
+
+    def cancel_at_pairwise(fraction, message):
+        seen.append(message)
+        if message.startswith("pairwise"):
+            raise Cancelled
+
+    with pytest.raises(Cancelled):
+        refine_collection(shapes, roi_of(collection.shapes[0]), settings=FAST, progress=cancel_at_pairwise)
+    assert seen[-1].startswith("pairwise")
+
+
+@pytest.fixture(scope="module")
+def permuted_copies():
+    """A reference and three vertex-permuted, rigidly moved copies: exact truth by construction."""
+    base = make_shape(900, seed=5)
+    rng = np.random.default_rng(0)
+    shapes, perms = [(base.vertices, base.faces)], [np.arange(len(base.vertices))]
+    for _ in range(3):
+        perm = rng.permutation(len(base.vertices))  # new vertex q is old vertex perm[q]
+        inverse = np.argsort(perm)
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        shapes.append((base.vertices[perm] @ q.T + rng.normal(size=3), inverse[base.faces]))
+        perms.append(perm)
+    return base, shapes, perms
+
+
+def test_consistent_network_gives_the_true_maps_at_every_stage(permuted_copies):
+    base, shapes, perms = permuted_copies
+    n = len(shapes)
+    # truth i -> j: vertex q of i is old vertex perms[i][q], which is vertex inverse_j[old] of j
+    inverses = [np.argsort(p) for p in perms]
+    truth = {(i, j): inverses[j][perms[i]] for i in range(n) for j in range(n) if i != j}
+    given = {e: truth[e] for e in network_edges(n)}
+    res = refine_collection(shapes, roi_of(base), initial_maps=given, settings=FAST)
+    for stage in ("pairwise", "groupwise", "roi"):
+        for (i, j), p2p in truth.items():
+            if stage == "pairwise" and 0 not in (i, j) and (i, j) not in given:
+                continue
+            assert (res.vertex_map(i, j, stage) == p2p).mean() > 0.99, (stage, i, j)
+    maps = {e: res.vertex_map(*e, "roi") for e in truth}
+    assert cycle_error(maps, [0, 1, 2, 0], *shapes[0]) < 1e-3
+    for i in range(1, n):
+        np.testing.assert_array_equal(res.roi_mask(i), res.roi_mask(0)[perms[i]])
+
+
+def test_a_chain_network_composes_towards_the_reference(permuted_copies):
+    base, shapes, perms = permuted_copies
+    inverses = [np.argsort(p) for p in perms]
+    given = {(i, j): inverses[j][perms[i]] for i, j in [(0, 1), (1, 0), (1, 2), (2, 1), (2, 3), (3, 2)]}
+    res = refine_collection(shapes, roi_of(base), initial_maps=given, settings=FAST)
+    truth_30 = inverses[0][perms[3]]
+    for stage in core.collection.STAGES:
+        assert (res.vertex_map(3, 0, stage) == truth_30).mean() > 0.99, stage
+
+
+def test_bad_roi_and_bad_initial_maps_are_refused_with_the_shape_named(permuted_copies):
+    base, shapes, perms = permuted_copies
+    with pytest.raises(RoiError, match="reference.*empty"):
+        refine_collection(shapes, [], settings=FAST)
+    with pytest.raises(RoiError, match=r"reference.*\[0, "):
+        refine_collection(shapes, [len(base.faces)], settings=FAST)
+    good = {(1, 0): np.zeros(len(base.vertices), dtype=np.int64)}
+    with pytest.raises(ValueError, match="does not connect shape 2, shape 3"):
+        refine_collection(shapes, roi_of(base), initial_maps=good, settings=FAST)
+    with pytest.raises(ValueError, match=r"initial_maps\[\(1, 0\)\].*\(900,\) integers"):
+        refine_collection(shapes, roi_of(base), initial_maps={(1, 0): np.zeros(5, dtype=np.int64)}, settings=FAST)
+    with pytest.raises(ValueError, match="at least two"):
+        refine_collection(shapes[:1], roi_of(base), settings=FAST)
+    with pytest.raises(ValueError, match="names"):
+        refine_collection(shapes, roi_of(base), settings=FAST, names=["only one"])
