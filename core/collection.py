@@ -19,8 +19,8 @@ import numpy as np
 from .cclb import consistent_latent_basis, latent_embedding, latent_p2p
 from .lmh import LocalHarmonics, auto_localized_harmonics, lmh_weights, localized_harmonics
 from .maps import fm_from_p2p, invert_p2p
-from .mesh import face_areas
-from .pairwise import match_pair, prepare_shape, zoomout_samples
+from .mesh import MeshReport, face_areas
+from .pairwise import PreparedShape, match_pair, match_prepared, prepare_full_shape, prepare_shape, zoomout_samples
 from .partial import bidirectional_partial_zoomout, covered_vertices
 from .settings import Settings
 from .spectra import Spectrum
@@ -49,6 +49,7 @@ class _Shape:
     name: str
     vertices: np.ndarray
     faces: np.ndarray
+    report: MeshReport
     spectrum: Spectrum
     ratio: float
 
@@ -173,11 +174,11 @@ def refine_collection(
         n_eigs = settings.partial_part_eigs if partial and i > 0 else settings.n_eigs
         V, F, rep, spec = prepare_shape(shape, names[i], settings, max(n_eigs, settings.n_eigs))
         warnings.extend(rep.warnings)
-        prepared.append((V, F, spec))
-    area_0 = prepared[0][2].scale ** 2
+        prepared.append((V, F, rep, spec))
+    area_0 = prepared[0][3].scale ** 2
     members = [
-        _Shape(names[i], V, F, spec, (spec.scale**2 / area_0) if partial else 1.0)
-        for i, (V, F, spec) in enumerate(prepared)
+        _Shape(names[i], V, F, rep, spec, (spec.scale**2 / area_0) if partial else 1.0)
+        for i, (V, F, rep, spec) in enumerate(prepared)
     ]
     roi_0 = _reference_roi(roi_faces, members[0])
     timings["spectra"] = time.perf_counter() - t
@@ -316,23 +317,31 @@ def _faces_inside(faces: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def _match_network(members, shapes, edges, partial, settings, report, warnings):
-    """Initial and refined vertex maps on every edge with match_pair, one call per unordered pair.
+    """Initial and refined vertex maps on every edge with match_pair's chain, one fit per unordered pair.
 
-    Partial collections follow the paper: the reference is full, and of two consecutive instances S_i
-    counts as full and S_{i+1} as the part.
+    Full shapes are prepared once (descriptors and the fit's operators) and matched pair by pair. Partial
+    collections follow the paper: the reference is full, and of two consecutive instances S_i counts as
+    full and S_{i+1} as the part.
     """
     pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})
     initial, refined, covered = {}, {}, {}
+    ready: dict[int, PreparedShape] = {}
     for count, (i, j) in enumerate(pairs):
         report(0.15 + 0.6 * count / len(pairs), f"pairwise maps {members[j].name} <-> {members[i].name}")
-        # a = j (the part when partial), b = i
-        pm = match_pair(shapes[j], shapes[i], settings=settings, partial=partial, names=(members[j].name,
-                                                                                            members[i].name))
-        warnings.extend(w for w in pm.warnings if w not in warnings)
+        if partial:  # a = j, the part; b = i
+            pm = match_pair(shapes[j], shapes[i], settings=settings, partial=True,
+                            names=(members[j].name, members[i].name))
+            warnings.extend(w for w in pm.warnings if w not in warnings)
+            if i == 0:
+                covered[j] = pm.covered_b
+        else:
+            for x in (i, j):
+                if x not in ready:
+                    m = members[x]
+                    ready[x] = prepare_full_shape(m.vertices, m.faces, m.report, m.spectrum, settings)
+            pm = match_prepared(ready[j], ready[i], settings)
         initial[(j, i)], initial[(i, j)] = pm.initial_ab, pm.initial_ba
         refined[(j, i)], refined[(i, j)] = pm.refined_ab, pm.refined_ba
-        if partial and i == 0:
-            covered[j] = pm.covered_b
     return initial, refined, covered
 
 

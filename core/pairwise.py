@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .descriptors import hks, normalize_l2, wks
-from .fmap import FitWeights, fit_functional_map, shape_operators
+from .fmap import FitWeights, ShapeOperators, fit_functional_map, shape_operators
 from .maps import p2p_from_fm
 from .mesh import MeshError, MeshReport, inspect_mesh, require_clean, validate_mesh
 from .sampling import farthest_point_sampling
@@ -103,6 +103,38 @@ def prepare_shape(
     return V, F, report, spec
 
 
+@dataclass(frozen=True)
+class PreparedShape:
+    """One full shape ready to be matched: validated mesh, its MeshReport, spectrum and the fit's operators.
+
+    A collection prepares each shape once and matches it against several others.
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    report: MeshReport
+    spectrum: Spectrum
+    operators: ShapeOperators
+
+
+def prepare_full_shape(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    report: MeshReport,
+    spec: Spectrum,
+    settings: Settings,
+    landmarks: np.ndarray | None = None,
+) -> PreparedShape:
+    """Descriptors and reduced operators (basis size settings.fit_k) of a shape from prepare_shape."""
+    k = settings.fit_k
+    descr = shape_descriptors(spec, settings, landmarks)
+    ops = shape_operators(
+        vertices, faces, spec.evals[:k], spec.evecs[:, :k], spec.mass, descr, orientation=settings.w_orient > 0
+    )
+    return PreparedShape(report.name, vertices, faces, report, spec, ops)
+
+
 def match_pair(
     a, b, *, settings: Settings | None = None, landmarks=None, partial: bool = False, names=("a", "b")
 ) -> PairMaps:
@@ -121,33 +153,37 @@ def match_pair(
         from .partial import match_partial  # partial builds on this module, so it is imported late
 
         return match_partial(a, b, settings=settings, names=names)
-    timings: dict[str, float] = {}
     t = time.perf_counter()
     Va, Fa, rep_a, spec_a = prepare_shape(a, names[0], settings)
     Vb, Fb, rep_b, spec_b = prepare_shape(b, names[1], settings)
     lm_a, lm_b = _check_landmarks(landmarks, len(Va), len(Vb))
-    timings["spectra"] = time.perf_counter() - t
+    timings = {"spectra": time.perf_counter() - t}
 
     t = time.perf_counter()
-    k = settings.fit_k
-    descr_a = shape_descriptors(spec_a, settings, lm_a)
-    descr_b = shape_descriptors(spec_b, settings, lm_b)
+    prep_a = prepare_full_shape(Va, Fa, rep_a, spec_a, settings, lm_a)
+    prep_b = prepare_full_shape(Vb, Fb, rep_b, spec_b, settings, lm_b)
     timings["descriptors"] = time.perf_counter() - t
+    maps = match_prepared(prep_a, prep_b, settings)
+    maps.timings = {**timings, **maps.timings}
+    return maps
 
+
+def match_prepared(a: PreparedShape, b: PreparedShape, settings: Settings) -> PairMaps:
+    """match_pair on two prepared full shapes: fitted functional map, its vertex maps, refinement."""
     t = time.perf_counter()
-    orient = settings.w_orient > 0
-    ops_a = shape_operators(Va, Fa, spec_a.evals[:k], spec_a.evecs[:, :k], spec_a.mass, descr_a, orientation=orient)
-    ops_b = shape_operators(Vb, Fb, spec_b.evals[:k], spec_b.evecs[:, :k], spec_b.mass, descr_b, orientation=orient)
+    spec_a, spec_b = a.spectrum, b.spectrum
     weights = FitWeights(settings.w_descr, settings.w_lap, settings.w_dcomm, settings.w_orient)
     # both constants are positive (sign convention) and of norm 1 on unit-area shapes
-    fm_ab = fit_functional_map(ops_a, ops_b, weights, first_coefficient=1.0, lap_mask=settings.lap_mask)
+    fm_ab = fit_functional_map(a.operators, b.operators, weights, first_coefficient=1.0, lap_mask=settings.lap_mask)
     fm_ba = fm_ab.T  # near-isometric pairs: the inverse of an orthogonal map is its transpose
     initial_ba = p2p_from_fm(fm_ab, spec_a.evecs, spec_b.evecs)
     initial_ab = p2p_from_fm(fm_ba, spec_b.evecs, spec_a.evecs)
-    timings["initial"] = time.perf_counter() - t
+    timings = {"initial": time.perf_counter() - t}
 
     t = time.perf_counter()
-    refined_ab, refined_ba = refine_pair(initial_ab, initial_ba, fm_ab, Va, Vb, spec_a, spec_b, settings)
+    refined_ab, refined_ba = refine_pair(
+        initial_ab, initial_ba, fm_ab, a.vertices, b.vertices, spec_a, spec_b, settings
+    )
     timings["zoomout"] = time.perf_counter() - t
     return PairMaps(
         initial_ab=initial_ab,
@@ -155,9 +191,9 @@ def match_pair(
         refined_ab=refined_ab,
         refined_ba=refined_ba,
         fm_ab=fm_ab,
-        reports=(rep_a, rep_b),
+        reports=(a.report, b.report),
         timings=timings,
-        warnings=rep_a.warnings + rep_b.warnings,
+        warnings=a.report.warnings + b.report.warnings,
     )
 
 
