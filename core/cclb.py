@@ -24,6 +24,7 @@ from scipy.sparse.csgraph import connected_components
 from .nn import nearest_neighbors
 
 DENSE_MAX_SIZE = 3000  # nK up to which W is diagonalised densely (robust with the degenerate null space)
+SPARSE_MAX_FRACTION = 20  # above DENSE_MAX_SIZE, eigsh only when it is asked for at most nK / 20 pairs
 ICSM_ZERO = 1e-4  # LP cycle slacks below this (Frobenius units) count as zero, as in pyFM
 CANONICALIZE = ("truncate_first", "canonicalize_first")
 
@@ -39,8 +40,8 @@ class CCLB:
     Y            : list of n arrays (K, m): latent basis of each shape, sum_i Y_i^T Y_i = n I
     nu           : (m,) ascending latent (limit-shape) eigenvalues, sum_i Y_i^T Lam_i Y_i = n diag(nu)
     weights      : {(i, j): w_ij} edge weights used in W
-    cycle_costs  : {(i, j, k): cost} of every directed 3-cycle i -> j -> k -> i (empty for adjacency weights
-                   given as a dict); see :func:`cycle_cost`
+    cycle_costs  : {(i, j, k): cost} of every directed 3-cycle i -> j -> k -> i (see :func:`cycle_cost`);
+                   filled for weights="icsm" only
     W_evals      : smallest eigenvalues of W, ascending (max(2m, K+1) of them, at most nK): a clear gap after
                    m means the latent subspace is well defined; a consistent network has K zeros
     column_norms : (n, m) |Y_i e_c|: about 1 when healthy; a column concentrated on a few shapes is suspect
@@ -85,23 +86,21 @@ def _check_maps(fms: dict, k: int | None = None, n: int | None = None) -> tuple[
     """Validated copy {(i, j): (k, k) float64} of the network (top-left blocks) and k."""
     k = _network_k(fms, k)
     out = {}
-    for edge in sorted(fms):
-        if not (
-            isinstance(edge, tuple) and len(edge) == 2 and all(isinstance(v, (int, np.integer)) for v in edge)
-        ):
+    for edge, fm in fms.items():
+        if not (isinstance(edge, tuple) and len(edge) == 2 and all(isinstance(v, (int, np.integer)) for v in edge)):
             raise NetworkError(f"network keys must be (i, j) pairs of shape ids, got {edge!r}")
         i, j = int(edge[0]), int(edge[1])
         if i == j or min(i, j) < 0 or (n is not None and max(i, j) >= n):
             bound = "non-negative" if n is None else f"in [0, {n})"
             raise NetworkError(f"edge {edge}: shape ids must be distinct and {bound}")
-        fm = np.asarray(fms[edge], dtype=np.float64)
+        fm = np.asarray(fm, dtype=np.float64)
         if fm.ndim != 2 or fm.shape[0] < k or fm.shape[1] < k:
-            raise NetworkError(f"fm_{i}{j} on edge ({i}, {j}): expected at least ({k}, {k}), got shape {fm.shape}")
+            raise NetworkError(f"map on edge ({i}, {j}): expected at least ({k}, {k}), got shape {fm.shape}")
         block = fm[:k, :k]
         if not np.all(np.isfinite(block)):
-            raise NetworkError(f"fm_{i}{j} on edge ({i}, {j}) has non-finite entries")
+            raise NetworkError(f"map on edge ({i}, {j}) has non-finite entries")
         out[(i, j)] = block
-    return out, k
+    return {e: out[e] for e in sorted(out)}, k
 
 
 def _check_connected(edges, n: int) -> None:
@@ -254,7 +253,8 @@ def clb_quad_form(fms: dict, weights: dict, n: int, k: int | None = None) -> sp.
 def _smallest_eigenpairs(W: sp.csr_matrix, count: int) -> tuple[np.ndarray, np.ndarray]:
     """The `count` smallest eigenpairs of the sparse PSD W, ascending, with unit-norm vectors."""
     size = W.shape[0]
-    if size <= DENSE_MAX_SIZE or count >= size - 1:
+    # shift-invert Lanczos wins only for a few pairs (nK = 4000: 60 pairs 5x faster, 300 pairs 3x slower)
+    if size <= DENSE_MAX_SIZE or count > size // SPARSE_MAX_FRACTION:
         return scipy.linalg.eigh(W.toarray(), subset_by_index=[0, count - 1])
     # shift-invert just below 0: W is singular (the constant latent vector), W - sigma I is not
     sigma = -1e-6 * max(1.0, float(W.diagonal().mean()))
@@ -367,8 +367,8 @@ def latent_embedding(
 def _embed(basis: np.ndarray, latent: np.ndarray, basis_name: str, latent_name: str) -> np.ndarray:
     if basis.ndim != 2 or latent.ndim != 2 or basis.shape[1] < latent.shape[0]:
         raise NetworkError(
-            f"latent embedding: {basis_name} {basis.shape} needs >= {latent_name}'s rows of columns, "
-            f"{latent_name} is {latent.shape}"
+            f"latent embedding: {basis_name} {basis.shape} and {latent_name} {np.shape(latent)} must be 2-D, with "
+            f"at least as many columns in {basis_name} as rows in {latent_name}"
         )
     return basis[:, : latent.shape[0]] @ latent
 

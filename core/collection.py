@@ -319,29 +319,32 @@ def _faces_inside(faces: np.ndarray, mask: np.ndarray) -> np.ndarray:
 def _match_network(members, shapes, edges, partial, settings, report, warnings):
     """Initial and refined vertex maps on every edge with match_pair's chain, one fit per unordered pair.
 
-    Full shapes are prepared once (descriptors and the fit's operators) and matched pair by pair. Partial
-    collections follow the paper: the reference is full, and of two consecutive instances S_i counts as
-    full and S_{i+1} as the part.
+    Full shapes are prepared once (descriptors and the fit's operators) and matched pair by pair. In a
+    partial collection the reference is the full shape of its pairs; of two instances the paper takes S_i
+    as full and S_{i+1} as the part, we take the one of smaller area as the part (FSPM assumes the part is
+    contained in the full shape, and a later scan can cover more).
     """
     pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})
     initial, refined, covered = {}, {}, {}
     ready: dict[int, PreparedShape] = {}
     for count, (i, j) in enumerate(pairs):
         report(0.15 + 0.6 * count / len(pairs), f"pairwise maps {members[j].name} <-> {members[i].name}")
-        if partial:  # a = j, the part; b = i
-            pm = match_pair(shapes[j], shapes[i], settings=settings, partial=True,
-                            names=(members[j].name, members[i].name))
+        if partial:
+            a, b = _part_and_full(members, i, j)
+            pm = match_pair(shapes[a], shapes[b], settings=settings, partial=True,
+                            names=(members[a].name, members[b].name))
             warnings.extend(w for w in pm.warnings if w not in warnings)
-            if i == 0:
-                covered[j] = pm.covered_b
+            if b == 0:
+                covered[a] = pm.covered_b
         else:
-            for x in (i, j):
+            a, b = j, i
+            for x in (a, b):
                 if x not in ready:
                     m = members[x]
                     ready[x] = prepare_full_shape(m.vertices, m.faces, m.report, m.spectrum, settings)
-            pm = match_prepared(ready[j], ready[i], settings)
-        initial[(j, i)], initial[(i, j)] = pm.initial_ab, pm.initial_ba
-        refined[(j, i)], refined[(i, j)] = pm.refined_ab, pm.refined_ba
+            pm = match_prepared(ready[a], ready[b], settings)
+        initial[(a, b)], initial[(b, a)] = pm.initial_ab, pm.initial_ba
+        refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
     return initial, refined, covered
 
 
@@ -389,7 +392,7 @@ def _refine_given(initial, members, partial, settings, report):
         return refined, covered
     pairs = sorted({(min(i, j), max(i, j)) for i, j in initial})
     for count, (a, b) in enumerate(pairs):
-        m, f = (a, b) if members[a].spectrum.scale < members[b].spectrum.scale else (b, a)
+        m, f = _part_and_full(members, a, b)
         report(0.15 + 0.6 * count / len(pairs), f"partial ZoomOut {members[m].name} <-> {members[f].name}")
         p2p_mf = initial.get((m, f))
         p2p_fm = initial.get((f, m))
@@ -403,8 +406,15 @@ def _refine_given(initial, members, partial, settings, report):
                                                k_init=settings.partial_k_init)
         refined[(m, f)], refined[(f, m)] = result.p2p_mn, result.p2p_nm
         if f == 0:
-            covered[m] = covered_vertices(result.p2p_mn, result.p2p_nm, members[0].vertices, members[0].faces)
+            covered[m] = covered_vertices(result.p2p_mn, members[0].vertices, members[0].faces)
     return refined, covered
+
+
+def _part_and_full(members, i: int, j: int) -> tuple[int, int]:
+    """(part, full) of a partial pair: the reference is always full, otherwise the smaller shape is the part."""
+    if 0 in (i, j):
+        return (j, i) if i == 0 else (i, j)
+    return (i, j) if members[i].spectrum.scale < members[j].spectrum.scale else (j, i)
 
 
 def _reachable(edges, n: int, start: int) -> set[int]:

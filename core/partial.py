@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .fspm import estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
@@ -127,14 +128,18 @@ def partial_zoomout(
 
 
 def covered_vertices(
-    p2p_mn: np.ndarray, p2p_nm: np.ndarray, vertices_n: np.ndarray, faces_n: np.ndarray, tolerance: float = 3.0
+    p2p_mn: np.ndarray, vertices_n: np.ndarray, faces_n: np.ndarray, radius: float = 1.0
 ) -> np.ndarray:
-    """(N_N,) bool: vertices v of the full shape whose round trip p2p_mn[p2p_nm[v]] comes back within
-    ``tolerance`` mean edge lengths of v, i.e. that the part covers consistently."""
+    """(N_N,) bool: vertices of the full shape within ``radius`` mean edge lengths of an image of p2p_mn.
+
+    The images of the part's vertices trace the region the part covers; the dilation closes the gaps
+    between images where the part is sampled more coarsely than the full shape. (A round-trip test through
+    p2p_nm was tried first: it passes wherever the two maps agree, also where both are wrong.)
+    """
     edges = vertices_n[faces_n[:, [1, 2, 0]]] - vertices_n[faces_n]
     mean_edge = float(np.linalg.norm(edges, axis=2).mean())
-    back = vertices_n[p2p_mn[p2p_nm]]
-    return np.linalg.norm(back - vertices_n, axis=1) <= tolerance * mean_edge
+    distance = cKDTree(vertices_n[np.unique(p2p_mn)]).query(vertices_n)[0]
+    return distance <= radius * mean_edge
 
 
 def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
@@ -201,7 +206,7 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
         k_init=settings.partial_k_init,
     )
     timings["zoomout"] = time.perf_counter() - t
-    covered = covered_vertices(refined.p2p_mn, refined.p2p_nm, Vb, Fb)
+    covered = covered_vertices(refined.p2p_mn, Vb, Fb)
     diagnostics.update(
         rank=refined.rank,
         slope=refined.slope,

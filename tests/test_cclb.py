@@ -89,10 +89,12 @@ def test_quad_form_uses_top_left_block():
 # ---------------------------------------------------------------------------------------- CLB / CCLB
 
 
-@pytest.mark.parametrize("dense_max", [cclb.DENSE_MAX_SIZE, 0], ids=["dense", "eigsh"])
+@pytest.mark.parametrize("solver", ["dense", "eigsh"])
 @pytest.mark.parametrize("weights", ["adjacency", "icsm"])
-def test_truncate_first_is_the_optimal_subspace(monkeypatch, dense_max, weights):
-    monkeypatch.setattr(cclb, "DENSE_MAX_SIZE", dense_max)
+def test_truncate_first_is_the_optimal_subspace(monkeypatch, solver, weights):
+    if solver == "eigsh":  # the path of large networks, forced on a small one
+        monkeypatch.setattr(cclb, "DENSE_MAX_SIZE", 0)
+        monkeypatch.setattr(cclb, "SPARSE_MAX_FRACTION", 2)
     n, k, m = 6, 10, 4
     _, fms, evals = latent_network(n, k, noise=0.3, seed=3)
     res = cclb.consistent_latent_basis(fms, evals, m, weights=weights)
@@ -382,7 +384,7 @@ def test_invalid_networks_are_rejected():
         cclb.consistent_latent_basis(fms, evals + [evals[0]], 3)
     bad = dict(fms)
     bad[(0, 1)] = np.zeros((6, 5))
-    with pytest.raises(ValueError, match=r"fm_01 on edge \(0, 1\)"):
+    with pytest.raises(ValueError, match=r"map on edge \(0, 1\): expected at least \(6, 6\)"):
         cclb.consistent_latent_basis(bad, evals, 3, k=6)
     with pytest.raises(ValueError, match="one square shape"):
         cclb.consistent_latent_basis(bad, evals, 3)

@@ -194,3 +194,22 @@ def test_bad_roi_and_bad_initial_maps_are_refused_with_the_shape_named(permuted_
         refine_collection(shapes[:1], roi_of(base), settings=FAST)
     with pytest.raises(ValueError, match="names"):
         refine_collection(shapes, roi_of(base), settings=FAST, names=["only one"])
+
+
+def test_partial_collection_reports_coverage_and_maps_every_shape():
+    coll = make_collection(3, 900, seed=4, deform=0.3, partial=True)
+    shapes = [(s.vertices, s.faces) for s in coll.shapes]
+    res = refine_collection(shapes, roi_of(coll.shapes[0], 0.1, "head"), partial=True, settings=FAST)
+    n_0 = len(coll.shapes[0].vertices)
+    assert res.covered(0) is None
+    for i in (1, 2):
+        covered = res.covered(i)
+        assert covered.shape == (n_0,) and covered.dtype == bool
+        truly_covered = coll.truth(0, i) >= 0  # the reference point's counterpart was not cut away
+        # most of what the map calls covered is covered (the small generated cuts are hard: errors ~0.1-0.2),
+        # and most of what is covered is found
+        assert (covered & truly_covered).sum() > 0.7 * covered.sum()
+        assert (covered & truly_covered).sum() > 0.7 * truly_covered.sum()
+        for stage in core.collection.STAGES:
+            p2p = res.vertex_map(0, i, stage)
+            assert p2p.shape == (n_0,) and p2p.max() < len(coll.shapes[i].vertices)
