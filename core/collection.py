@@ -19,7 +19,7 @@ import numpy as np
 from .cclb import consistent_latent_basis, latent_embedding, latent_p2p
 from .lmh import LocalHarmonics, auto_localized_harmonics, lmh_weights, localized_harmonics
 from .maps import fm_from_p2p, invert_p2p
-from .mesh import MeshReport, face_areas
+from .mesh import CleanMesh, MeshReport, face_areas, p2p_from_user, p2p_to_user
 from .pairwise import PreparedShape, match_pair, match_prepared, prepare_full_shape, prepare_shape, zoomout_samples
 from .partial import bidirectional_partial_zoomout, covered_vertices
 from .settings import Settings
@@ -89,6 +89,7 @@ class CollectionResult:
     _roi_functions: list[np.ndarray]
     _covered: list[np.ndarray | None]
     _embeddings: dict[str, list[np.ndarray]]
+    _cleans: list[CleanMesh]
     _paths: dict[tuple[int, int], list[int]] = field(default_factory=dict)
 
     @property
@@ -105,11 +106,15 @@ class CollectionResult:
         i, j = self._check_shape(i), self._check_shape(j)
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+        if i == j:
+            return np.arange(len(self._cleans[i].from_user), dtype=np.int64)
+        return p2p_to_user(self._clean_map(i, j, stage), self._cleans[i], self._cleans[j])
+
+    def _clean_map(self, i: int, j: int, stage: str) -> np.ndarray:
+        """(n_i,) the vertex map i -> j between the clean meshes."""
         maps = self._maps[stage]
         if (i, j) in maps:
             return maps[(i, j)]
-        if i == j:
-            return np.arange(len(self._roi_masks[i]), dtype=np.int64)
         if stage in self._embeddings:
             emb = self._embeddings[stage]
             maps[(i, j)] = latent_p2p(emb[i], emb[j])
@@ -127,13 +132,16 @@ class CollectionResult:
         return image
 
     def roi_mask(self, i: int) -> np.ndarray:
-        return self._roi_masks[self._check_shape(i)]
+        clean = self._cleans[self._check_shape(i)]
+        return self._roi_masks[i][clean.from_user] & clean.represented
 
     def roi_function(self, i: int) -> np.ndarray:
-        return self._roi_functions[self._check_shape(i)]
+        clean = self._cleans[self._check_shape(i)]
+        return np.where(clean.represented, self._roi_functions[i][clean.from_user], 0.0)
 
     def covered(self, i: int) -> np.ndarray | None:
-        return self._covered[self._check_shape(i)]
+        covered, reference = self._covered[self._check_shape(i)], self._cleans[0]
+        return None if covered is None else covered[reference.from_user] & reference.represented
 
 
 def refine_collection(
@@ -172,23 +180,24 @@ def refine_collection(
     for i, shape in enumerate(shapes):
         report(0.15 * i / n, f"spectrum of {names[i]}")
         n_eigs = settings.partial_part_eigs if partial and i > 0 else settings.n_eigs
-        V, F, rep, spec = prepare_shape(shape, names[i], settings, max(n_eigs, settings.n_eigs))
-        warnings.extend(rep.warnings)
-        prepared.append((V, F, rep, spec))
-    area_0 = prepared[0][3].scale ** 2
+        clean, spec = prepare_shape(shape, names[i], settings, max(n_eigs, settings.n_eigs))
+        warnings.extend(clean.notes)
+        prepared.append((clean, spec))
+    cleans = [clean for clean, _ in prepared]
+    area_0 = prepared[0][1].scale ** 2
     members = [
-        _Shape(names[i], V, F, rep, spec, (spec.scale**2 / area_0) if partial else 1.0)
-        for i, (V, F, rep, spec) in enumerate(prepared)
+        _Shape(names[i], c.vertices, c.faces, c.report, spec, (spec.scale**2 / area_0) if partial else 1.0)
+        for i, (c, spec) in enumerate(prepared)
     ]
-    roi_0 = _reference_roi(roi_faces, members[0])
+    roi_0 = _reference_roi(roi_faces, members[0], cleans[0])
     timings["spectra"] = time.perf_counter() - t
 
     t = time.perf_counter()
     if initial_maps is None:
         edges = network_edges(n)
-        initial, refined, covered = _match_network(members, shapes, edges, partial, settings, report, warnings)
+        initial, refined, covered = _match_network(members, edges, partial, settings, report, warnings)
     else:
-        initial = _check_initial_maps(initial_maps, members)
+        initial = _check_initial_maps(initial_maps, members, cleans)
         edges = sorted(initial)
         refined, covered = _refine_given(initial, members, partial, settings, report)
     timings["pairwise"] = time.perf_counter() - t
@@ -263,6 +272,7 @@ def refine_collection(
         _roi_functions=roi_functions,
         _covered=[None] + [covered.get(i) for i in range(1, n)],
         _embeddings={"groupwise": emb_global, "roi": emb_roi},
+        _cleans=cleans,
         _paths=paths,
     )
 
@@ -297,16 +307,20 @@ def network_edges(n: int) -> list[tuple[int, int]]:
     return sorted(star + chain)
 
 
-def _reference_roi(roi_faces, reference: _Shape) -> np.ndarray:
-    """(N_0,) bool: vertices of the reference on at least one ROI face."""
+def _reference_roi(roi_faces, reference: _Shape, clean: CleanMesh) -> np.ndarray:
+    """(n_0,) bool: vertices of the clean reference on at least one ROI face (roi_faces: the user's face ids)."""
     faces = np.asarray(roi_faces)
     if faces.ndim != 1 or (faces.size and not np.issubdtype(faces.dtype, np.integer)):
         raise RoiError(f"{reference.name}: roi_faces must be a 1-D array of face indices, got shape {faces.shape}")
     if faces.size == 0:
         raise RoiError(f"{reference.name}: the ROI is empty (no face selected)")
-    n_faces = len(reference.faces)
+    n_faces = len(clean.face_from_user)
     if faces.min() < 0 or faces.max() >= n_faces:
         raise RoiError(f"{reference.name}: ROI face ids must lie in [0, {n_faces}), got {faces.min()}..{faces.max()}")
+    faces = clean.faces_from_user_ids(faces)
+    if faces.size == 0:
+        raise RoiError(f"{reference.name}: every ROI face was dropped by the cleaning (degenerate faces or "
+                       "another connected component)")
     mask = np.zeros(reference.n, dtype=bool)
     mask[reference.faces[faces].ravel()] = True
     return mask
@@ -316,7 +330,7 @@ def _faces_inside(faces: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return mask[faces].all(axis=1)
 
 
-def _match_network(members, shapes, edges, partial, settings, report, warnings):
+def _match_network(members, edges, partial, settings, report, warnings):
     """Initial and refined vertex maps on every edge with match_pair's chain, one fit per unordered pair.
 
     Full shapes are prepared once (descriptors and the fit's operators) and matched pair by pair. In a
@@ -331,8 +345,9 @@ def _match_network(members, shapes, edges, partial, settings, report, warnings):
         report(0.15 + 0.6 * count / len(pairs), f"pairwise maps {members[j].name} <-> {members[i].name}")
         if partial:
             a, b = _part_and_full(members, i, j)
-            pm = match_pair(shapes[a], shapes[b], settings=settings, partial=True,
-                            names=(members[a].name, members[b].name))
+            # the clean meshes: cleaning them again is the identity, so the maps come back on clean vertices
+            pm = match_pair((members[a].vertices, members[a].faces), (members[b].vertices, members[b].faces),
+                            settings=settings, partial=True, names=(members[a].name, members[b].name))
             warnings.extend(w for w in pm.warnings if w not in warnings)
             if b == 0:
                 covered[a] = pm.covered_b
@@ -348,7 +363,8 @@ def _match_network(members, shapes, edges, partial, settings, report, warnings):
     return initial, refined, covered
 
 
-def _check_initial_maps(initial_maps, members) -> dict[tuple[int, int], np.ndarray]:
+def _check_initial_maps(initial_maps, members, cleans) -> dict[tuple[int, int], np.ndarray]:
+    """The user's maps {(i, j): (N_user_i,) user vertex ids on j}, checked, as maps between the clean meshes."""
     n = len(members)
     if not isinstance(initial_maps, dict) or not initial_maps:
         raise ValueError("initial_maps must be a non-empty dict {(i, j): vertex ids on shape j, one per vertex of i}")
@@ -360,14 +376,15 @@ def _check_initial_maps(initial_maps, members) -> dict[tuple[int, int], np.ndarr
         if not (0 <= i < n and 0 <= j < n) or i == j:
             raise ValueError(f"initial_maps: key {key} must name two different shapes in [0, {n})")
         p2p = np.asarray(value)
-        if p2p.shape != (members[i].n,) or not np.issubdtype(p2p.dtype, np.integer):
+        n_i, n_j = len(cleans[i].from_user), len(cleans[j].from_user)
+        if p2p.shape != (n_i,) or not np.issubdtype(p2p.dtype, np.integer):
             raise ValueError(
-                f"initial_maps[{key}]: expected ({members[i].n},) integers (a vertex of {members[j].name} for each "
+                f"initial_maps[{key}]: expected ({n_i},) integers (a vertex of {members[j].name} for each "
                 f"vertex of {members[i].name}), got {p2p.dtype} {p2p.shape}"
             )
-        if p2p.min() < 0 or p2p.max() >= members[j].n:
-            raise ValueError(f"initial_maps[{key}]: vertex ids must lie in [0, {members[j].n}) ({members[j].name})")
-        out[(i, j)] = p2p.astype(np.int64)
+        if p2p.min() < 0 or p2p.max() >= n_j:
+            raise ValueError(f"initial_maps[{key}]: vertex ids must lie in [0, {n_j}) ({members[j].name})")
+        out[(i, j)] = p2p_from_user(p2p.astype(np.int64), cleans[i], cleans[j])
     reached = _reachable(list(out), n, 0)
     if len(reached) < n:
         missing = [members[i].name for i in range(n) if i not in reached]

@@ -6,6 +6,7 @@ the vertex of b matched to vertex q of a.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -14,7 +15,7 @@ import numpy as np
 from .descriptors import hks, normalize_l2, wks
 from .fmap import FitWeights, ShapeOperators, fit_functional_map, shape_operators
 from .maps import p2p_from_fm
-from .mesh import MeshError, MeshReport, inspect_mesh, require_clean, validate_mesh
+from .mesh import CleanMesh, MeshError, MeshReport, clean_mesh, p2p_to_user
 from .sampling import farthest_point_sampling
 from .settings import Settings
 from .spectra import Spectrum, compute_spectrum
@@ -84,23 +85,33 @@ def _check_landmarks(landmarks, n_a: int, n_b: int) -> tuple[np.ndarray | None, 
     return lm[:, 0], lm[:, 1]
 
 
-def prepare_shape(
-    shape, name: str, settings: Settings, n_eigs: int | None = None
-) -> tuple[np.ndarray, np.ndarray, MeshReport, Spectrum]:
-    """Validated (vertices (N, 3), faces (F, 3)), their MeshReport and n_eigs eigenpairs (default
-    settings.n_eigs) of one (vertices, faces) input; MeshError names the shape."""
+def prepare_shape(shape, name: str, settings: Settings, n_eigs: int | None = None) -> tuple[CleanMesh, Spectrum]:
+    """The clean mesh (core.mesh.clean_mesh, with its index maps to the user's vertices) and n_eigs eigenpairs
+    (default settings.n_eigs) of one (vertices, faces) input; MeshError names the shape."""
     n_eigs = n_eigs or settings.n_eigs
     try:
         vertices, faces = shape
     except (TypeError, ValueError) as exc:
         raise MeshError(f"{name}: expected a (vertices, faces) pair") from exc
-    V, F = validate_mesh(vertices, faces, name)
-    report = inspect_mesh(V, F, name)
-    require_clean(report)
-    if n_eigs >= len(V):
-        raise MeshError(f"{name}: {len(V)} vertices is too few for {n_eigs} eigenpairs")
-    spec = compute_spectrum(V, F, n_eigs, laplacian_kind=settings.laplacian, sigma=settings.eigsh_sigma, name=name)
-    return V, F, report, spec
+    clean = clean_mesh(vertices, faces, name, n_eigs)
+    spec = compute_spectrum(
+        clean.vertices, clean.faces, n_eigs, laplacian_kind=settings.laplacian, sigma=settings.eigsh_sigma, name=name
+    )
+    return clean, spec
+
+
+def maps_to_user(maps: PairMaps, clean_a: CleanMesh, clean_b: CleanMesh) -> PairMaps:
+    """PairMaps computed on two clean meshes, on the user's vertices instead (fm_ab stays in the clean meshes'
+    bases); the cleaning notes lead its warnings."""
+    return dataclasses.replace(
+        maps,
+        initial_ab=p2p_to_user(maps.initial_ab, clean_a, clean_b),
+        initial_ba=p2p_to_user(maps.initial_ba, clean_b, clean_a),
+        refined_ab=p2p_to_user(maps.refined_ab, clean_a, clean_b),
+        refined_ba=p2p_to_user(maps.refined_ba, clean_b, clean_a),
+        covered_b=None if maps.covered_b is None else maps.covered_b[clean_b.from_user] & clean_b.represented,
+        warnings=clean_a.notes + clean_b.notes + maps.warnings,
+    )
 
 
 @dataclass(frozen=True)
@@ -154,18 +165,20 @@ def match_pair(
 
         return match_partial(a, b, settings=settings, names=names)
     t = time.perf_counter()
-    Va, Fa, rep_a, spec_a = prepare_shape(a, names[0], settings)
-    Vb, Fb, rep_b, spec_b = prepare_shape(b, names[1], settings)
-    lm_a, lm_b = _check_landmarks(landmarks, len(Va), len(Vb))
+    clean_a, spec_a = prepare_shape(a, names[0], settings)
+    clean_b, spec_b = prepare_shape(b, names[1], settings)
+    lm_a, lm_b = _check_landmarks(landmarks, len(clean_a.from_user), len(clean_b.from_user))
+    if lm_a is not None:  # the user's vertex ids, on the clean meshes
+        lm_a, lm_b = clean_a.from_user[lm_a], clean_b.from_user[lm_b]
     timings = {"spectra": time.perf_counter() - t}
 
     t = time.perf_counter()
-    prep_a = prepare_full_shape(Va, Fa, rep_a, spec_a, settings, lm_a)
-    prep_b = prepare_full_shape(Vb, Fb, rep_b, spec_b, settings, lm_b)
+    prep_a = prepare_full_shape(clean_a.vertices, clean_a.faces, clean_a.report, spec_a, settings, lm_a)
+    prep_b = prepare_full_shape(clean_b.vertices, clean_b.faces, clean_b.report, spec_b, settings, lm_b)
     timings["descriptors"] = time.perf_counter() - t
     maps = match_prepared(prep_a, prep_b, settings)
     maps.timings = {**timings, **maps.timings}
-    return maps
+    return maps_to_user(maps, clean_a, clean_b)
 
 
 def match_prepared(a: PreparedShape, b: PreparedShape, settings: Settings) -> PairMaps:
@@ -193,7 +206,6 @@ def match_prepared(a: PreparedShape, b: PreparedShape, settings: Settings) -> Pa
         fm_ab=fm_ab,
         reports=(a.report, b.report),
         timings=timings,
-        warnings=a.report.warnings + b.report.warnings,
     )
 
 

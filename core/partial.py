@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from .fspm import estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
 from .nn import nearest_neighbors
-from .pairwise import PairMaps, prepare_shape
+from .pairwise import PairMaps, maps_to_user, prepare_shape
 from .settings import Settings
 from .shot import shot
 from .spectra import Spectrum
@@ -152,10 +152,11 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     """
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    Va, Fa, rep_a, spec_a = prepare_shape(a, names[0], settings, settings.partial_part_eigs)
-    Vb, Fb, rep_b, spec_b = prepare_shape(b, names[1], settings, max(settings.partial_k_full, settings.fspm.k))
+    clean_a, spec_a = prepare_shape(a, names[0], settings, settings.partial_part_eigs)
+    clean_b, spec_b = prepare_shape(b, names[1], settings, max(settings.partial_k_full, settings.fspm.k))
+    Va, Fa, Vb, Fb = clean_a.vertices, clean_a.faces, clean_b.vertices, clean_b.faces
     timings["spectra"] = time.perf_counter() - t
-    warnings = rep_a.warnings + rep_b.warnings
+    warnings: list[str] = []
 
     t = time.perf_counter()
     radius = settings.shot_radius_rel * spec_b.scale
@@ -220,15 +221,16 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
             f"{names[0]}: rank slope {refined.slope:.2f} far from the area ratio {refined.area_ratio:.2f} "
             "(extra components or too few eigenpairs?)"
         )
-    return PairMaps(
+    maps = PairMaps(
         initial_ab=initial_ab,
         initial_ba=initial_ba,
         refined_ab=refined.p2p_mn,
         refined_ba=refined.p2p_nm,
         fm_ab=refined.fm_mn,
-        reports=(rep_a, rep_b),
+        reports=(clean_a.report, clean_b.report),
         timings=timings,
         warnings=warnings,
         covered_b=covered,
         diagnostics=diagnostics,
     )
+    return maps_to_user(maps, clean_a, clean_b)

@@ -1,13 +1,23 @@
-"""Blender layer of roifmap: registration of the extension's Blender classes.
+"""Blender layer of roifmap: properties (props), operators (ops), the sidebar panel (ui), and the headless
+scripting API (api) they all use; mesh_io does the bpy reading and writing, worker runs the core.
 
-The operators, panels and properties arrive with the Blender UI; until then there is nothing to
-register, and the extension enables and disables cleanly.
+The modules are imported in register(), so importing this package needs no bpy.
 """
 
 
 def register() -> None:
-    """Register the extension's Blender classes (none yet)."""
+    """Register properties, operators and panels, in that order."""
+    from . import ops, props, ui
+
+    props.register()
+    ops.register()
+    ui.register()
 
 
 def unregister() -> None:
-    """Unregister what ``register`` registered (nothing yet)."""
+    """Unregister what register() registered."""
+    from . import ops, props, ui
+
+    ui.unregister()
+    ops.unregister()
+    props.unregister()

@@ -159,8 +159,16 @@ def test_bad_shapes_are_rejected_naming_them(pair):
     bad[3] = np.inf
     with pytest.raises(MeshError, match="right: 1 vertices have NaN or infinite"):
         match_pair(pair["a"], (bad, Fa), settings=SETTINGS, names=("left", "right"))
-    with pytest.raises(MeshError, match="right: 1 vertices belong to no face"):
-        match_pair(pair["a"], (np.vstack([Va, [[0.0, 0, 0]]]), Fa), settings=SETTINGS, names=("left", "right"))
+
+
+def test_a_loose_vertex_is_cleaned_and_takes_the_map_of_its_nearest_vertex(pair):
+    Va, Fa = pair["a"]
+    loose = match_pair(pair["a"], (np.vstack([Va, [[0.0, 0, 0]]]), Fa), settings=SETTINGS, names=("left", "right"))
+    assert "right: dropped 1 vertices that belong to no face" in loose.warnings
+    assert loose.refined_ab.shape == (len(Va),) and loose.refined_ba.shape == (len(Va) + 1,)
+    assert np.mean(loose.refined_ab == np.arange(len(Va))) > 0.99  # a matched to an exact copy of itself
+    nearest = np.argmin(np.linalg.norm(Va, axis=1))
+    assert loose.refined_ba[len(Va)] == loose.refined_ba[nearest]
 
 
 def test_too_few_vertices_for_the_basis_is_rejected(pair):

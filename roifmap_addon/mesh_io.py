@@ -1,0 +1,360 @@
+"""bpy reading and writing for roifmap: mesh arrays for the core, the stored ROI, and the outputs roifmap owns.
+
+Everything works on explicit objects. Reads work in Object and Edit Mode (Edit Mode data comes from bmesh or
+``update_from_editmode``, notes §8.1); writes of vertex groups and attributes need Object Mode (callers wrap
+them in :func:`object_mode`). Vertex-group names and attributes live on the mesh, so ownership (what roifmap
+created and may replace or remove) is recorded on the mesh too, as a JSON list in ``mesh["roifmap_owned"]``.
+"""
+
+from __future__ import annotations
+
+import json
+from contextlib import contextmanager
+
+import bmesh
+import bpy
+import numpy as np
+
+ROI_ATTRIBUTE = "roifmap_roi_faces"  # int FACE attribute on the reference: 1 inside the ROI
+OWNED_KEY = "roifmap_owned"
+RUN_KEY = "roifmap_run"
+
+# Point attribute types a transfer can carry: foreach key and values per vertex.
+ATTRIBUTE_LAYOUT = {
+    "FLOAT": ("value", 1, np.float32),
+    "INT": ("value", 1, np.int32),
+    "INT8": ("value", 1, np.int32),
+    "BOOLEAN": ("value", 1, bool),
+    "FLOAT2": ("vector", 2, np.float32),
+    "FLOAT_VECTOR": ("vector", 3, np.float32),
+    "FLOAT_COLOR": ("color", 4, np.float32),
+    "BYTE_COLOR": ("color", 4, np.float32),
+}
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+
+
+def mesh_arrays(obj) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World-space geometry of `obj`'s base mesh, triangulated for the core.
+
+    Returns vertices (N, 3) float64 (world space: partial matching compares sizes, so object scale counts),
+    triangles (T, 3) int64 indexing them, and triangle_polygon (T,) int64, the polygon each triangle came from.
+    """
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()
+    me = obj.data
+    co = np.empty(3 * len(me.vertices), dtype=np.float32)
+    me.vertices.foreach_get("co", co)
+    matrix = np.array(obj.matrix_world, dtype=np.float64)
+    vertices = co.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    me.calc_loop_triangles()
+    tris = np.empty(3 * len(me.loop_triangles), dtype=np.int32)
+    me.loop_triangles.foreach_get("vertices", tris)
+    tri_poly = np.empty(len(me.loop_triangles), dtype=np.int32)
+    me.loop_triangles.foreach_get("polygon_index", tri_poly)
+    return vertices, tris.reshape(-1, 3).astype(np.int64), tri_poly.astype(np.int64)
+
+
+def local_vertices(obj) -> np.ndarray:
+    """(N, 3) float64 object-space vertex positions."""
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()
+    co = np.empty(3 * len(obj.data.vertices), dtype=np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3).astype(np.float64)
+
+
+def polygon_vertex_ids(me) -> tuple[np.ndarray, np.ndarray]:
+    """(L,) vertex id of every loop and (L,) polygon id of every loop of mesh `me` (Object Mode data)."""
+    loop_vertex = np.empty(len(me.loops), dtype=np.int32)
+    me.loops.foreach_get("vertex_index", loop_vertex)
+    totals = np.empty(len(me.polygons), dtype=np.int32)
+    me.polygons.foreach_get("loop_total", totals)
+    return loop_vertex.astype(np.int64), np.repeat(np.arange(len(me.polygons)), totals)
+
+
+# ---------------------------------------------------------------------------------------------- ROI faces
+
+
+def selected_faces(obj) -> np.ndarray:
+    """(P,) bool: which polygons are selected (Edit Mode: the live bmesh selection)."""
+    me = obj.data
+    if obj.mode == "EDIT":
+        bm = bmesh.from_edit_mesh(me)
+        return np.fromiter((f.select for f in bm.faces), dtype=bool, count=len(bm.faces))
+    sel = np.empty(len(me.polygons), dtype=bool)
+    me.polygons.foreach_get("select", sel)
+    return sel
+
+
+def read_roi(obj) -> np.ndarray | None:
+    """(P,) bool: the stored ROI face flags of `obj`, or None if it has none."""
+    me = obj.data
+    if obj.mode == "EDIT":
+        bm = bmesh.from_edit_mesh(me)
+        layer = bm.faces.layers.int.get(ROI_ATTRIBUTE)
+        if layer is None:
+            return None
+        return np.fromiter((f[layer] for f in bm.faces), dtype=np.int64, count=len(bm.faces)) > 0
+    attr = me.attributes.get(ROI_ATTRIBUTE)
+    if attr is None or attr.domain != "FACE" or attr.data_type != "INT":
+        return None
+    values = np.empty(len(me.polygons), dtype=np.int32)
+    attr.data.foreach_get("value", values)
+    return values > 0
+
+
+def write_roi(obj, faces: np.ndarray) -> None:
+    """Store the (P,) bool face flags `faces` as the ROI of `obj` (an int FACE attribute, kept by edits, undo
+    and saving)."""
+    me = obj.data
+    if obj.mode == "EDIT":
+        bm = bmesh.from_edit_mesh(me)
+        layer = bm.faces.layers.int.get(ROI_ATTRIBUTE) or bm.faces.layers.int.new(ROI_ATTRIBUTE)
+        for face, inside in zip(bm.faces, faces.tolist(), strict=True):
+            face[layer] = int(inside)
+        bmesh.update_edit_mesh(me, loop_triangles=False, destructive=False)
+        return
+    attr = me.attributes.get(ROI_ATTRIBUTE)
+    if attr is not None and (attr.domain != "FACE" or attr.data_type != "INT"):
+        me.attributes.remove(attr)
+        attr = None
+    if attr is None:
+        attr = me.attributes.new(ROI_ATTRIBUTE, "INT", "FACE")
+    attr.data.foreach_set("value", faces.astype(np.int32))
+    me.update()
+
+
+def remove_roi(obj) -> bool:
+    """Remove the stored ROI of `obj`; True if there was one."""
+    me = obj.data
+    if obj.mode == "EDIT":
+        bm = bmesh.from_edit_mesh(me)
+        layer = bm.faces.layers.int.get(ROI_ATTRIBUTE)
+        if layer is None:
+            return False
+        bm.faces.layers.int.remove(layer)
+        bmesh.update_edit_mesh(me, loop_triangles=False, destructive=False)
+        return True
+    attr = me.attributes.get(ROI_ATTRIBUTE)
+    if attr is None:
+        return False
+    me.attributes.remove(attr)
+    return True
+
+
+def select_faces(obj, faces: np.ndarray) -> None:
+    """Make exactly the (P,) bool `faces` selected (with their edges and vertices), in either mode."""
+    me = obj.data
+    if obj.mode == "EDIT":
+        bm = bmesh.from_edit_mesh(me)
+        for elements in (bm.verts, bm.edges, bm.faces):
+            for element in elements:
+                element.select = False
+        for face, inside in zip(bm.faces, faces.tolist(), strict=True):
+            if inside:
+                face.select_set(True)
+        bm.select_flush_mode()
+        bmesh.update_edit_mesh(me, loop_triangles=False, destructive=False)
+        return
+    loop_vertex, loop_poly = polygon_vertex_ids(me)
+    loop_edge = np.empty(len(me.loops), dtype=np.int32)
+    me.loops.foreach_get("edge_index", loop_edge)
+    in_roi = faces[loop_poly]
+    verts = np.zeros(len(me.vertices), dtype=bool)
+    verts[loop_vertex[in_roi]] = True
+    edges = np.zeros(len(me.edges), dtype=bool)
+    edges[loop_edge[in_roi]] = True
+    me.vertices.foreach_set("select", verts)
+    me.edges.foreach_set("select", edges)
+    me.polygons.foreach_set("select", faces.astype(bool))
+    me.update()
+
+
+def faces_in_vertex_group(obj, weights: np.ndarray, threshold: float) -> np.ndarray:
+    """(P,) bool: polygons whose every vertex has (N,) `weights` >= threshold."""
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()
+    loop_vertex, loop_poly = polygon_vertex_ids(obj.data)
+    outside = np.zeros(len(obj.data.polygons), dtype=bool)
+    np.logical_or.at(outside, loop_poly, weights[loop_vertex] < threshold)
+    return ~outside
+
+
+# ---------------------------------------------------------------------------------------------- ownership
+
+
+def owned(me) -> set[str]:
+    """What roifmap created on mesh `me`: entries 'vgroup:<name>' and 'attr:<name>'."""
+    raw = me.get(OWNED_KEY)
+    return set(json.loads(raw)) if isinstance(raw, str) else set()
+
+
+def set_owned(me, entries: set[str]) -> None:
+    if entries:
+        me[OWNED_KEY] = json.dumps(sorted(entries))
+    elif OWNED_KEY in me:
+        del me[OWNED_KEY]
+
+
+def clash(obj, kind: str, name: str, *, overwrite: bool) -> str | None:
+    """Why roifmap may not write a `kind` ('vgroup' or 'attr') called `name` on `obj`, or None if it may.
+
+    Data roifmap did not create is refused unless `overwrite`; a vertex group and an attribute can never share
+    a name (Blender refuses the attribute), and Blender's own attributes are never touched.
+    """
+    me = obj.data
+    mine = owned(me)
+    attr = me.attributes.get(name)
+    group = obj.vertex_groups.get(name)
+    if name.startswith(".") or (attr is not None and (attr.is_required or attr.is_internal)):
+        return f"'{name}' is one of Blender's own attribute names"
+    if name == ROI_ATTRIBUTE:
+        return f"'{name}' is where roifmap stores the ROI"
+    if kind == "vgroup":
+        if attr is not None:
+            return f"an attribute named '{name}' exists (a vertex group cannot share its name)"
+        if group is not None and f"vgroup:{name}" not in mine and not overwrite:
+            return f"vertex group '{name}' exists and was not written by roifmap"
+    else:
+        if group is not None:
+            return f"a vertex group named '{name}' exists (an attribute cannot share its name)"
+        if attr is not None and f"attr:{name}" not in mine and not overwrite:
+            return f"attribute '{name}' exists and was not written by roifmap"
+    return None
+
+
+def _claim(me, kind: str, name: str) -> None:
+    set_owned(me, owned(me) | {f"{kind}:{name}"})
+
+
+# ---------------------------------------------------------------------------------------------- writing
+
+
+def read_vertex_group(obj, name: str) -> np.ndarray | None:
+    """(N,) float64 weights of vertex group `name` (0 for vertices not in it), or None if there is none."""
+    group = obj.vertex_groups.get(name)
+    if group is None:
+        return None
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()
+    index = group.index
+    weights = np.zeros(len(obj.data.vertices))
+    for vertex in obj.data.vertices:
+        for element in vertex.groups:
+            if element.group == index:
+                weights[vertex.index] = element.weight
+    return weights
+
+
+def write_vertex_group(obj, name: str, weights: np.ndarray, mode: str = "REPLACE") -> None:
+    """Write (N,) weights in [0, 1] to vertex group `name` (created if absent), combined with its current
+    weights by `mode` (results.combine); vertices with weight 0 leave the group. Object Mode only."""
+    from .results import combine
+
+    group = obj.vertex_groups.get(name)
+    old = read_vertex_group(obj, name) if group is not None and mode != "REPLACE" else None
+    if group is None:
+        group = obj.vertex_groups.new(name=name)
+    new = combine(old, np.asarray(weights, dtype=np.float64), mode).astype(np.float32)
+    group.remove(range(len(new)))
+    # one add() call per distinct weight: a binary ROI is a single call
+    levels, inverse = np.unique(new, return_inverse=True)
+    for level_id, level in enumerate(levels):
+        if level > 0:
+            group.add(np.flatnonzero(inverse == level_id).tolist(), float(level), "REPLACE")
+    _claim(obj.data, "vgroup", name)
+
+
+def read_point_attribute(obj, name: str) -> tuple[str, np.ndarray] | None:
+    """(data_type, (N, width) values) of POINT attribute `name`, or None if absent; ValueError for other domains
+    or types a transfer cannot carry."""
+    me = obj.data
+    attr = me.attributes.get(name)
+    if attr is None:
+        return None
+    if attr.domain != "POINT":
+        raise ValueError(f"{obj.name}: attribute '{name}' is on the {attr.domain} domain; only POINT ones transfer")
+    if attr.data_type not in ATTRIBUTE_LAYOUT:
+        raise ValueError(f"{obj.name}: attribute '{name}' has type {attr.data_type}, which cannot be transferred")
+    key, width, dtype = ATTRIBUTE_LAYOUT[attr.data_type]
+    values = np.empty(width * len(me.vertices), dtype=dtype)
+    attr.data.foreach_get(key, values)
+    return attr.data_type, values.reshape(len(me.vertices), width)
+
+
+def write_point_attribute(obj, name: str, data_type: str, values: np.ndarray) -> None:
+    """Write (N,) or (N, width) `values` to POINT attribute `name` of type `data_type` (recreated when its type or
+    domain differ). Object Mode only."""
+    me = obj.data
+    attr = me.attributes.get(name)
+    if attr is not None and (attr.data_type != data_type or attr.domain != "POINT"):
+        me.attributes.remove(attr)
+        attr = None
+    if attr is None:
+        attr = me.attributes.new(name, data_type, "POINT")
+        if attr is None:  # Blender returns None when a vertex group has the name (clash() rules this out)
+            raise ValueError(f"{obj.name}: Blender refused to create attribute '{name}'")
+    key, _, dtype = ATTRIBUTE_LAYOUT[data_type]
+    attr.data.foreach_set(key, np.ascontiguousarray(values, dtype=dtype).ravel())
+    _claim(me, "attr", name)
+
+
+def set_active_color(obj, name: str) -> bool:
+    """Make colour attribute `name` the active one (what Solid/Attribute shading and Workbench show)."""
+    colors = obj.data.color_attributes
+    attr = colors.get(name)
+    if attr is None:
+        return False
+    colors.active_color = attr
+    return True
+
+
+def remove_owned(obj) -> list[str]:
+    """Remove every vertex group and attribute roifmap created on `obj` (nothing else), and the run record;
+    returns the names removed. Object Mode only."""
+    me = obj.data
+    removed = []
+    for entry in sorted(owned(me)):
+        kind, name = entry.split(":", 1)
+        if kind == "vgroup":
+            group = obj.vertex_groups.get(name)
+            if group is not None:
+                obj.vertex_groups.remove(group)
+                removed.append(name)
+        else:
+            attr = me.attributes.get(name)
+            if attr is not None:
+                me.attributes.remove(attr)
+                removed.append(name)
+    set_owned(me, set())
+    if RUN_KEY in obj:
+        del obj[RUN_KEY]
+    me.update()
+    return removed
+
+
+# ---------------------------------------------------------------------------------------------- modes
+
+
+@contextmanager
+def object_mode():
+    """Leave Edit (or a paint) Mode for the duration, then restore the active object and its mode.
+
+    Selection is untouched; mode_set works on the view layer's active object, so that is what is restored.
+    """
+    context = bpy.context
+    if context.mode == "OBJECT":
+        yield
+        return
+    view_layer = context.view_layer
+    active = view_layer.objects.active
+    mode = active.mode if active is not None else "OBJECT"
+    bpy.ops.object.mode_set(mode="OBJECT")
+    try:
+        yield
+    finally:
+        if active is not None and active.name in view_layer.objects:
+            view_layer.objects.active = active
+            bpy.ops.object.mode_set(mode=mode)

@@ -1,0 +1,449 @@
+"""Operators of roifmap: thin wrappers that read the scene's settings and call api.
+
+"Refine and transfer" is modal in the UI: invoke() starts the core in a worker process (api.WorkerRun) and a
+0.1 s timer; every TIMER event polls the worker without blocking, shows progress in the status bar and the
+panel, and Esc asks the worker to stop (nothing is written). When the worker is done the outputs are written
+in one step, which is one undo step. execute() is the same run, blocking, in this process: Blender calls it
+in background mode (INVOKE falls back to execute there) and for scripts.
+"""
+
+from __future__ import annotations
+
+import time
+
+import bpy
+from bpy.props import EnumProperty, StringProperty
+
+from .. import core
+from . import api
+
+TIMER_S = 0.1
+
+
+def _props(context):
+    return context.scene.roifmap
+
+
+def _prefs():
+    addon = bpy.context.preferences.addons.get(api.ROOT_PACKAGE)
+    return getattr(addon, "preferences", None)
+
+
+def _report_run(op, report: api.RunReport) -> set[str]:
+    """Send a RunReport to the info bar: one line per failed target, warnings, and the summary."""
+    for name, reason in report.failed.items():
+        op.report({"WARNING"}, f"{name}: {reason}")
+    for warning in report.warnings + [w for t in report.targets for w in t.warnings]:
+        op.report({"WARNING"}, warning)
+    op.report({"INFO"} if report.written else {"ERROR"}, report.summary())
+    bpy.context.window_manager.roifmap_state.last_report = report.summary()
+    return {"FINISHED"} if report.written else {"CANCELLED"}
+
+
+def _reference(op, context):
+    """The scene's reference, or the active mesh (which becomes the reference)."""
+    props = _props(context)
+    obj = props.reference
+    if obj is None and context.active_object is not None and context.active_object.type == "MESH":
+        obj = props.reference = context.active_object
+    if obj is None:
+        op.report({"ERROR"}, "Choose a reference mesh (or make it the active object)")
+    return obj
+
+
+class ROIFMAP_OT_set_roi_from_selection(bpy.types.Operator):
+    """Store the selected faces of the reference as its ROI (kept through mode changes, undo and saving)"""
+
+    bl_idname = "roifmap.set_roi_from_selection"
+    bl_label = "Set ROI from Selected Faces"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        obj = _reference(self, context)
+        if obj is None:
+            return {"CANCELLED"}
+        try:
+            count = api.set_roi_from_selection(obj)
+        except api.RoifmapError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"ROI of {obj.name}: {count} faces")
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_set_roi_from_vertex_group(bpy.types.Operator):
+    """Store as ROI the faces of the reference whose vertices all belong to the chosen vertex group"""
+
+    bl_idname = "roifmap.set_roi_from_vertex_group"
+    bl_label = "Set ROI from Vertex Group"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        obj = _reference(self, context)
+        if obj is None:
+            return {"CANCELLED"}
+        try:
+            count = api.set_roi_from_vertex_group(obj, _props(context).roi_vertex_group)
+        except api.RoifmapError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"ROI of {obj.name}: {count} faces")
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_select_roi(bpy.types.Operator):
+    """Select the stored ROI faces of the reference (enters Edit Mode when the reference is active)"""
+
+    bl_idname = "roifmap.select_roi"
+    bl_label = "Select ROI"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        obj = _reference(self, context)
+        if obj is None:
+            return {"CANCELLED"}
+        try:
+            count = api.select_roi(obj)
+        except api.RoifmapError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        if context.mode == "OBJECT" and context.view_layer.objects.active == obj:
+            bpy.ops.object.mode_set(mode="EDIT")
+            context.tool_settings.mesh_select_mode = (False, False, True)
+        self.report({"INFO"}, f"Selected the {count} ROI faces of {obj.name}")
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_clear_roi(bpy.types.Operator):
+    """Remove the stored ROI of the reference"""
+
+    bl_idname = "roifmap.clear_roi"
+    bl_label = "Clear ROI"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        obj = _reference(self, context)
+        if obj is None:
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"{obj.name}: ROI removed" if api.clear_roi(obj) else f"{obj.name} had no ROI")
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_target_add_selected(bpy.types.Operator):
+    """Add the selected meshes (not the reference) to the targets"""
+
+    bl_idname = "roifmap.target_add_selected"
+    bl_label = "Add Selected"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        props = _props(context)
+        selected = list(context.selected_objects)
+        if not selected:
+            self.report({"ERROR"}, "Nothing selected: select the target meshes in the viewport")
+            return {"CANCELLED"}
+        present = set(props.target_objects())
+        added, skipped = [], []
+        for obj in sorted(selected, key=lambda o: o.name):
+            if obj.type != "MESH":
+                skipped.append(f"{obj.name} (not a mesh)")
+            elif obj == props.reference:
+                skipped.append(f"{obj.name} (the reference)")
+            elif obj not in present:
+                props.targets.add().object = obj
+                added.append(obj.name)
+        if skipped:
+            self.report({"WARNING"}, "Skipped: " + ", ".join(skipped))
+        if not added:
+            self.report({"ERROR"} if skipped else {"INFO"}, "No target added")
+            return {"CANCELLED"} if skipped else {"FINISHED"}
+        props.targets_index = len(props.targets) - 1
+        self.report({"INFO"}, "Added targets: " + ", ".join(added))
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_target_remove(bpy.types.Operator):
+    """Remove the highlighted target from the list"""
+
+    bl_idname = "roifmap.target_remove"
+    bl_label = "Remove Target"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return len(_props(context).targets) > 0
+
+    def execute(self, context):
+        props = _props(context)
+        props.targets.remove(min(props.targets_index, len(props.targets) - 1))
+        props.targets_index = max(0, min(props.targets_index, len(props.targets) - 1))
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_target_clear(bpy.types.Operator):
+    """Empty the target list"""
+
+    bl_idname = "roifmap.target_clear"
+    bl_label = "Clear Targets"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        _props(context).targets.clear()
+        return {"FINISHED"}
+
+
+def _show_progress(context, run: api.WorkerRun) -> None:
+    state = context.window_manager.roifmap_state
+    state.progress, state.message = run.progress, run.message
+    text = f"roifmap: {run.message} ({100 * run.progress:.0f}%), Esc to cancel"
+    context.workspace.status_text_set(text)
+    scale = 9999 if bpy.app.version >= (5, 0, 0) else 99
+    context.window_manager.progress_update(int(run.progress * scale))
+    for area in context.screen.areas if context.screen else ():
+        if area.type == "VIEW_3D":
+            area.tag_redraw()
+
+
+def _stop(op, context) -> None:
+    """Remove the timer, the status text and the progress display of a modal run."""
+    wm = context.window_manager
+    if getattr(op, "_timer", None) is not None:
+        wm.event_timer_remove(op._timer)
+        op._timer = None
+    context.workspace.status_text_set(None)
+    wm.progress_end()
+    wm.roifmap_state.running = False
+
+
+def _blocking_progress(fraction: float, message: str) -> None:
+    bpy.context.window_manager.roifmap_state.progress = fraction
+    if bpy.app.background:
+        print(f"roifmap: {100 * fraction:5.1f}% {message}", flush=True)
+
+
+class ROIFMAP_OT_refine_and_transfer(bpy.types.Operator):
+    """Refine the correspondences around the reference's ROI and write the ROI, a colormap, the matched vertex
+    and a confidence on every target (Esc cancels and writes nothing)"""
+
+    bl_idname = "roifmap.refine_and_transfer"
+    bl_label = "Refine and Transfer"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        props = _props(context)
+        if context.window_manager.roifmap_state.running:
+            cls.poll_message_set("A roifmap run is in progress (Esc cancels it)")
+            return False
+        if props.reference is None:
+            cls.poll_message_set("Choose a reference mesh")
+            return False
+        if not len(props.targets):
+            cls.poll_message_set("Add target meshes")
+            return False
+        return True
+
+    def execute(self, context):
+        props = _props(context)
+        try:
+            report = api.refine_and_transfer(
+                props.reference,
+                props.target_objects(),
+                settings=props.settings(),
+                partial=props.partial,
+                outputs=props.outputs(),
+                progress=_blocking_progress,
+            )
+        except core.Cancelled:
+            self.report({"WARNING"}, "roifmap: cancelled, nothing was written")
+            return {"CANCELLED"}
+        except api.RoifmapError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return _report_run(self, report)
+
+    def invoke(self, context, event):
+        prefs = _prefs()
+        if prefs is not None and not prefs.use_worker:
+            return self.execute(context)
+        result = self.start(context)
+        if result == {"RUNNING_MODAL"}:
+            context.window_manager.modal_handler_add(self)
+        return result
+
+    def start(self, context) -> set[str]:
+        """Check the input, start the worker and the timer (split from invoke so tests can drive it)."""
+        props = _props(context)
+        try:
+            job = api.prepare(
+                props.reference,
+                props.target_objects(),
+                settings=props.settings(),
+                partial=props.partial,
+                outputs=props.outputs(),
+            )
+        except api.RoifmapError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        for name, reason in job.failed.items():
+            self.report({"WARNING"}, f"{name}: left out, {reason}")
+        try:
+            self._run = api.WorkerRun(job)
+        except OSError as exc:
+            self.report({"ERROR"}, f"roifmap: could not start the worker process ({exc})")
+            return {"CANCELLED"}
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(TIMER_S, window=context.window)
+        wm.roifmap_state.running = True
+        wm.progress_begin(0, 9999 if bpy.app.version >= (5, 0, 0) else 99)
+        _show_progress(context, self._run)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC" and event.value == "PRESS":
+            self._run.cancel()
+            _show_progress(context, self._run)
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        status = self._run.poll()
+        _show_progress(context, self._run)
+        if status is None:
+            return {"PASS_THROUGH"}
+        _stop(self, context)
+        run, self._run = self._run, None
+        try:
+            if status == "cancelled":
+                self.report({"WARNING"}, "roifmap: cancelled, nothing was written")
+                return {"CANCELLED"}
+            if status == "error":
+                self.report({"ERROR"}, f"roifmap: {run.error}")
+                return {"CANCELLED"}
+            report = api.apply(run.job, run.result(), seconds=time.perf_counter() - run.started)
+            return _report_run(self, report)
+        finally:
+            run.close()
+
+    def cancel(self, context):
+        """Blender stops the modal run (file loaded, window closed): stop the worker, write nothing."""
+        _stop(self, context)
+        if getattr(self, "_run", None) is not None:
+            self._run.cancel()
+            self._run.close()
+            self._run = None
+
+
+class ROIFMAP_OT_clear_results(bpy.types.Operator):
+    """Remove what roifmap wrote on the reference and the targets (never your own vertex groups or attributes)"""
+
+    bl_idname = "roifmap.clear_results"
+    bl_label = "Clear Results"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        props = _props(context)
+        removed = api.clear_results([props.reference, *props.target_objects()])
+        count = sum(len(v) for v in removed.values())
+        self.report({"INFO"}, f"roifmap: removed {count} outputs from {len(removed)} objects")
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_transfer_attribute(bpy.types.Operator):
+    """Carry a vertex group or point attribute of the reference to the targets through the refined maps"""
+
+    bl_idname = "roifmap.transfer_attribute"
+    bl_label = "Transfer to Targets"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        props = _props(context)
+        if not props.transfer_source:
+            self.report({"ERROR"}, "Choose a vertex group or point attribute of the reference")
+            return {"CANCELLED"}
+        try:
+            report = api.transfer_attribute(
+                props.reference,
+                props.target_objects(),
+                props.transfer_source,
+                output=props.transfer_output or None,
+                mode=props.write_mode,
+                overwrite=props.overwrite,
+            )
+        except api.RoifmapError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return _report_run(self, report)
+
+
+class ROIFMAP_OT_show_colormap(bpy.types.Operator):
+    """Show roifmap's colour output on the reference and the targets in every 3D view (Solid, Attribute colour)"""
+
+    bl_idname = "roifmap.show_colormap"
+    bl_label = "Show Colormap"
+    bl_options = {"REGISTER", "UNDO"}
+
+    which: EnumProperty(
+        name="Show",
+        items=(
+            ("COLORMAP", "Colormap", "The reference's coordinates as colours"),
+            ("ROI", "ROI", "The transferred ROI"),
+        ),
+        default="COLORMAP",
+    )
+
+    def execute(self, context):
+        props = _props(context)
+        outputs = props.outputs()
+        name = outputs.color if self.which == "COLORMAP" else outputs.roi_color
+        views = api.show_colormap([props.reference, *props.target_objects()], name)
+        self.report({"INFO"}, f"roifmap: showing '{name}' in {views} 3D views")
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_contact_sheet(bpy.types.Operator):
+    """Render the reference and the targets side by side, coloured by the transferred ROI, to a PNG"""
+
+    bl_idname = "roifmap.contact_sheet"
+    bl_label = "Contact Sheet"
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="//roifmap_contact_sheet.png")
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        props = _props(context)
+        try:
+            path = api.contact_sheet([props.reference, *props.target_objects()], self.filepath)
+        except api.RoifmapError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"roifmap: contact sheet written to {path}")
+        return {"FINISHED"}
+
+
+CLASSES = (
+    ROIFMAP_OT_set_roi_from_selection,
+    ROIFMAP_OT_set_roi_from_vertex_group,
+    ROIFMAP_OT_select_roi,
+    ROIFMAP_OT_clear_roi,
+    ROIFMAP_OT_target_add_selected,
+    ROIFMAP_OT_target_remove,
+    ROIFMAP_OT_target_clear,
+    ROIFMAP_OT_refine_and_transfer,
+    ROIFMAP_OT_clear_results,
+    ROIFMAP_OT_transfer_attribute,
+    ROIFMAP_OT_show_colormap,
+    ROIFMAP_OT_contact_sheet,
+)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+
+
+def unregister() -> None:
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,204 @@
+"""Blender properties of roifmap: the scene's run setup, the window manager's job state, the preferences.
+
+``Scene.roifmap`` (saved with the file, undoable): reference, targets, partial toggle, parameters (defaults read
+from core.Settings, the paper's values), output names and write mode. ``WindowManager.roifmap_state`` (not saved,
+not undone): progress of the running job. The ROI itself lives on the reference mesh (mesh_io.ROI_ATTRIBUTE).
+"""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
+
+from .. import core
+from . import api
+
+_DEFAULTS = core.Settings()
+_OUT = api.OutputOptions()
+
+
+def _is_mesh(_self, obj) -> bool:
+    return obj.type == "MESH"
+
+
+def _reference_names(self, _context, edit_text):
+    """Vertex groups and point attributes of the reference, for the name fields that pick one."""
+    ref = self.reference
+    if ref is None or ref.type != "MESH":
+        return []
+    names = [g.name for g in ref.vertex_groups]
+    names += [a.name for a in ref.data.attributes if a.domain == "POINT" and not a.name.startswith(".")]
+    return [n for n in names if edit_text.lower() in n.lower()]
+
+
+def _reference_groups(self, _context, edit_text):
+    ref = self.reference
+    if ref is None or ref.type != "MESH":
+        return []
+    return [g.name for g in ref.vertex_groups if edit_text.lower() in g.name.lower()]
+
+
+class ROIFMAP_PG_target(bpy.types.PropertyGroup):
+    object: PointerProperty(name="Object", type=bpy.types.Object, poll=_is_mesh)
+
+
+class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
+    reference: PointerProperty(
+        name="Reference", type=bpy.types.Object, poll=_is_mesh, description="The mesh whose ROI is transferred"
+    )
+    targets: CollectionProperty(type=ROIFMAP_PG_target)
+    targets_index: IntProperty(default=0)
+    partial: BoolProperty(
+        name="Partial scans",
+        default=False,
+        description="The targets are partial scans of the reference's subject (partial functional maps, Alg. 1)",
+    )
+    roi_vertex_group: StringProperty(
+        name="Vertex group", description="Vertex group of the reference to make the ROI from", search=_reference_groups
+    )
+    # parameters (paper defaults: core.Settings)
+    roi_transfer: EnumProperty(
+        name="ROI transfer",
+        items=(
+            ("pointwise", "Pointwise", "Carry the reference ROI along the vertex maps"),
+            ("functional", "Functional", "Carry the ROI indicator through the functional maps (smooth)"),
+        ),
+        default=_DEFAULTS.roi_transfer,
+    )
+    cclb_k: IntProperty(name="K", min=4, max=200, default=_DEFAULTS.cclb_k, description="Size of the global maps")
+    cclb_m: IntProperty(name="M", min=1, max=200, default=_DEFAULTS.cclb_m, description="Size of the latent basis")
+    lmh_k: IntProperty(name="K'", min=2, max=100, default=_DEFAULTS.lmh_k, description="Localized harmonics per shape")
+    lmh_m: IntProperty(name="M'", min=1, max=100, default=_DEFAULTS.lmh_m, description="Local latent vectors")
+    lmh_mode: EnumProperty(
+        name="μ, η",
+        items=(
+            ("auto", "Auto", "Per shape, the smallest locality weight keeping the harmonics inside the ROI"),
+            ("relative", "Relative", "μ and η are multiples of the K-th eigenvalue of the unit-area shape"),
+            ("absolute", "Absolute", "μ and η in the scene's units (1/area), as in the paper's Table 1"),
+        ),
+        default=_DEFAULTS.lmh_mode,
+    )
+    lmh_mu: FloatProperty(name="μ", min=0.0, default=_DEFAULTS.lmh_mu, description="Locality weight")
+    lmh_eta: FloatProperty(name="η", min=0.0, default=_DEFAULTS.lmh_eta, description="Orthogonality weight")
+    partial_iters: IntProperty(
+        name="Alg. 1 iterations", min=1, max=50, default=_DEFAULTS.partial_iters, description="Partial ZoomOut steps"
+    )
+    fit_k: IntProperty(name="Fit size", min=4, max=200, default=_DEFAULTS.fit_k, description="Initial map size")
+    zoomout_k_final: IntProperty(
+        name="ZoomOut size", min=4, max=300, default=_DEFAULTS.zoomout_k_final, description="Refined map size"
+    )
+    # outputs
+    out_roi_group: StringProperty(name="ROI group", default=_OUT.roi_group)
+    out_roi_weight: StringProperty(name="ROI weight", default=_OUT.roi_weight)
+    out_color: StringProperty(name="Colormap", default=_OUT.color)
+    out_roi_color: StringProperty(name="ROI colour", default=_OUT.roi_color)
+    out_match: StringProperty(name="Match", default=_OUT.match)
+    out_confidence: StringProperty(name="Confidence", default=_OUT.confidence)
+    write_mode: EnumProperty(
+        name="Write mode",
+        items=(
+            ("REPLACE", "Replace", "Replace roifmap's previous ROI group and weight"),
+            ("ADD", "Add", "Add to roifmap's previous ROI (clipped to 1)"),
+            ("MAX", "Max", "Keep the larger of old and new"),
+        ),
+        default="REPLACE",
+    )
+    overwrite: BoolProperty(
+        name="Overwrite user data",
+        default=False,
+        description="Also replace vertex groups and attributes of the same names that roifmap did not create",
+    )
+    # carrying more (issue item 5)
+    transfer_source: StringProperty(
+        name="Source", description="Vertex group or point attribute of the reference", search=_reference_names
+    )
+    transfer_output: StringProperty(name="Output", description="Name on the targets (default: roifmap_<source>)")
+
+    def target_objects(self) -> list:
+        return [t.object for t in self.targets]
+
+    def settings(self):
+        """core.Settings from the panel (api.RoifmapError if the combination is invalid)."""
+        values = {
+            name: getattr(self, name)
+            for name in (
+                "roi_transfer",
+                "cclb_k",
+                "cclb_m",
+                "lmh_k",
+                "lmh_m",
+                "lmh_mode",
+                "lmh_mu",
+                "lmh_eta",
+                "partial_iters",
+                "fit_k",
+                "zoomout_k_final",
+            )
+        }
+        try:
+            return core.Settings(**values)
+        except ValueError as exc:
+            raise api.RoifmapError(f"parameters: {exc}") from exc
+
+    def outputs(self) -> api.OutputOptions:
+        return api.OutputOptions(
+            roi_group=self.out_roi_group,
+            roi_weight=self.out_roi_weight,
+            color=self.out_color,
+            roi_color=self.out_roi_color,
+            match=self.out_match,
+            confidence=self.out_confidence,
+            write_mode=self.write_mode,
+            overwrite=self.overwrite,
+        )
+
+
+class ROIFMAP_PG_state(bpy.types.PropertyGroup):
+    running: BoolProperty(default=False)
+    progress: FloatProperty(default=0.0, min=0.0, max=1.0, subtype="FACTOR")
+    message: StringProperty(default="")
+    last_report: StringProperty(default="")
+
+
+class ROIFMAP_AP_preferences(bpy.types.AddonPreferences):
+    bl_idname = api.ROOT_PACKAGE
+
+    use_disk_cache: BoolProperty(
+        name="Cache eigenpairs on disk",
+        default=True,
+        description="Keep Laplacian eigenpairs in the extension's user folder, so reruns skip them",
+    )
+    use_worker: BoolProperty(
+        name="Run in a worker process",
+        default=True,
+        description="Compute in a separate process so Blender stays responsive (Esc cancels)",
+    )
+
+    def draw(self, _context):
+        self.layout.prop(self, "use_disk_cache")
+        self.layout.prop(self, "use_worker")
+
+
+CLASSES = (ROIFMAP_PG_target, ROIFMAP_PG_scene, ROIFMAP_PG_state, ROIFMAP_AP_preferences)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.roifmap = PointerProperty(type=ROIFMAP_PG_scene)
+    bpy.types.WindowManager.roifmap_state = PointerProperty(type=ROIFMAP_PG_state)
+
+
+def unregister() -> None:
+    del bpy.types.WindowManager.roifmap_state
+    del bpy.types.Scene.roifmap
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

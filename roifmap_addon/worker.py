@@ -1,0 +1,151 @@
+"""Runs ``core.refine_collection`` for the add-on, in Blender's process or in a worker process.
+
+No bpy here. :func:`solve` takes the core module as an argument and returns plain arrays; the add-on calls it
+in-process for blocking runs, and the modal operator runs this file as a script in a separate Python
+(``python -I worker.py JOB_DIR``), the way Blender's extension manager drives its own worker.
+
+A job folder holds
+  job.json     : sys_path (the parent's, for numpy, scipy and the extension's bundled wheels), core_dir,
+                 core_package (the package name core has in Blender), cache_dir (or null), partial, names,
+                 settings (see :func:`settings_to_dict`)
+  input.npz    : vertices_<i> (N_i, 3) float64, triangles_<i> (T_i, 3) int64, roi_triangles (R,) int64
+The worker writes
+  messages.jsonl : one JSON object per line: {"progress": f, "message": s} while it runs, then one
+                   {"status": "done" | "cancelled" | "error", ...}
+  result.npz     : the arrays of :func:`solve` (written before the "done" line)
+and stops at the next progress call once a file named ``cancel`` appears in the folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import os
+import sys
+import traceback
+
+import numpy as np
+
+STAGES = ("initial", "pairwise", "groupwise", "roi")
+CANCEL_FILE = "cancel"
+MESSAGES_FILE = "messages.jsonl"
+RESULT_FILE = "result.npz"
+INPUT_FILE = "input.npz"
+JOB_FILE = "job.json"
+
+
+def settings_to_dict(settings) -> dict:
+    """A JSON-able dict of a core.Settings (nested dataclasses become dicts)."""
+    return dataclasses.asdict(settings)
+
+
+def settings_from_dict(core, values: dict):
+    """core.Settings from :func:`settings_to_dict` output; nested dataclass fields are rebuilt from their default's
+    type, so the worker needs no knowledge of Settings' layout."""
+    defaults = core.Settings()
+    kwargs = {}
+    for name, value in values.items():
+        default = getattr(defaults, name)
+        kwargs[name] = type(default)(**value) if dataclasses.is_dataclass(default) else value
+    return core.Settings(**kwargs)
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)
+
+
+def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progress=None) -> dict:
+    """Run core.refine_collection and flatten its result into the arrays the add-on writes.
+
+    shapes : list of (vertices (N_i, 3) float64, triangles (T_i, 3) int64), shapes[0] the reference
+    roi_triangles : (R,) int64 triangle ids on the reference
+    Returns {"map_i0_<stage>_<i>": (N_i,) ids on the reference, "map_0i_<stage>_<i>": (N_0,) ids on shape i,
+    "roi_function_<i>": (N_i,) float, "roi_mask_<i>": (N_i,) bool, "covered_<i>": (N_0,) bool (partial only),
+    "diagnostics": 0-d str (JSON)} for every shape i >= 1 and stage in STAGES; roi_* also for i = 0.
+    """
+    result = core.refine_collection(
+        shapes, roi_triangles, partial=partial, settings=settings, progress=progress, names=names
+    )
+    out = {"roi_function_0": np.asarray(result.roi_function(0)), "roi_mask_0": np.asarray(result.roi_mask(0))}
+    for i in range(1, len(shapes)):
+        for stage in STAGES:
+            out[f"map_i0_{stage}_{i}"] = np.asarray(result.vertex_map(i, 0, stage), dtype=np.int64)
+            out[f"map_0i_{stage}_{i}"] = np.asarray(result.vertex_map(0, i, stage), dtype=np.int64)
+        out[f"roi_function_{i}"] = np.asarray(result.roi_function(i), dtype=np.float64)
+        out[f"roi_mask_{i}"] = np.asarray(result.roi_mask(i), dtype=bool)
+        covered = result.covered(i)
+        if covered is not None:
+            out[f"covered_{i}"] = np.asarray(covered, dtype=bool)
+    out["diagnostics"] = np.array(json.dumps(result.diagnostics, default=_json_default))
+    return out
+
+
+def _load_core(job: dict):
+    """Import core from its folder under the package name it has in Blender, so its relative imports resolve."""
+    name = job["core_package"]
+    spec = importlib.util.spec_from_file_location(
+        name, os.path.join(job["core_dir"], "__init__.py"), submodule_search_locations=[job["core_dir"]]
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def main(job_dir: str) -> int:
+    with open(os.path.join(job_dir, JOB_FILE), encoding="utf-8") as fh:
+        job = json.load(fh)
+    # -I ignores PYTHONPATH, so the parent's path (numpy, scipy, bundled wheels) comes through the job file.
+    sys.path[:0] = [p for p in job["sys_path"] if p not in sys.path]
+    with open(os.path.join(job_dir, MESSAGES_FILE), "a", encoding="utf-8") as out:
+
+        def send(**message):
+            out.write(json.dumps(message) + "\n")
+            out.flush()
+
+        cancelled: tuple = ()
+        try:
+            core = _load_core(job)
+            cancelled = (core.Cancelled,)
+            if job.get("cache_dir"):
+                core.spectra.set_disk_cache(job["cache_dir"])
+            cancel_path = os.path.join(job_dir, CANCEL_FILE)
+
+            def progress(fraction, message):
+                if os.path.exists(cancel_path):
+                    raise core.Cancelled("cancelled by the user")
+                send(progress=float(fraction), message=str(message))
+
+            with np.load(os.path.join(job_dir, INPUT_FILE), allow_pickle=False) as data:
+                shapes = [(data[f"vertices_{i}"], data[f"triangles_{i}"]) for i in range(len(job["names"]))]
+                roi = data["roi_triangles"]
+            arrays = solve(
+                core,
+                shapes,
+                roi,
+                partial=job["partial"],
+                settings=settings_from_dict(core, job["settings"]),
+                names=job["names"],
+                progress=progress,
+            )
+            tmp = os.path.join(job_dir, "result.tmp.npz")
+            np.savez(tmp, **arrays)
+            os.replace(tmp, os.path.join(job_dir, RESULT_FILE))
+            send(status="done")
+            return 0
+        except Exception as exc:  # the parent reports it; the traceback goes to stderr
+            if isinstance(exc, cancelled):
+                send(status="cancelled")
+                return 0
+            traceback.print_exc()
+            send(status="error", error=f"{type(exc).__name__}: {exc}")
+            return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1]))

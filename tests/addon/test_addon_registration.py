@@ -1,0 +1,131 @@
+"""The extension registers its operators, panels and properties, with the paper's defaults in the panel."""
+
+import pytest
+
+pytestmark = pytest.mark.bpy
+
+OPERATORS = (
+    "set_roi_from_selection",
+    "set_roi_from_vertex_group",
+    "select_roi",
+    "clear_roi",
+    "target_add_selected",
+    "target_remove",
+    "target_clear",
+    "refine_and_transfer",
+    "clear_results",
+    "transfer_attribute",
+    "show_colormap",
+    "contact_sheet",
+)
+
+
+def test_operators_panels_and_properties_are_registered(bpy):
+    for name in OPERATORS:
+        assert hasattr(bpy.ops.roifmap, name), name
+        assert bpy.ops.roifmap.__getattr__(name).get_rna_type().identifier.startswith("ROIFMAP_OT_")
+    for cls in (
+        "ROIFMAP_PT_main",
+        "ROIFMAP_PT_parameters",
+        "ROIFMAP_PT_outputs",
+        "ROIFMAP_PT_qa",
+        "ROIFMAP_UL_targets",
+    ):
+        assert hasattr(bpy.types, cls), cls
+    assert bpy.types.ROIFMAP_PT_main.bl_space_type == "VIEW_3D"
+    assert bpy.types.ROIFMAP_PT_main.bl_region_type == "UI"
+    assert hasattr(bpy.context.scene, "roifmap")
+    assert hasattr(bpy.context.window_manager, "roifmap_state")
+    prefs = bpy.context.preferences.addons["bl_ext.pytest_repo.roifmap"].preferences
+    assert prefs.use_disk_cache and prefs.use_worker
+
+
+def test_panel_defaults_are_the_papers(bpy):
+    # the paper's Table/§ values (dossier §18), written out here rather than read from core.Settings
+    props = bpy.context.scene.roifmap
+    assert (props.cclb_k, props.cclb_m, props.lmh_k, props.lmh_m) == (40, 30, 20, 10)
+    assert props.partial_iters == 5
+    assert props.roi_transfer == "pointwise"
+    assert props.write_mode == "REPLACE"
+    assert not props.overwrite
+    names = [
+        props.out_roi_group,
+        props.out_roi_weight,
+        props.out_color,
+        props.out_roi_color,
+        props.out_match,
+        props.out_confidence,
+    ]
+    assert all(n.startswith("roifmap_") for n in names)
+    assert len(set(names)) == len(names)
+
+
+class FakeLayout:
+    """Records what a panel draws and checks every property and operator it names exists (bpy draws no UI
+    headless)."""
+
+    def __init__(self, bpy, log):
+        self.bpy, self.log = bpy, log
+
+    def prop(self, data, name, **_kw):
+        assert name in data.bl_rna.properties, f"{type(data).__name__} has no property {name!r}"
+        self.log.append(("prop", name))
+
+    def operator(self, idname, **_kw):
+        category, name = idname.split(".")
+        assert hasattr(getattr(self.bpy.ops, category), name), idname
+        self.log.append(("operator", idname))
+        return type("OperatorProperties", (), {})()
+
+    def template_list(self, list_type, _list_id, data, prop, active_data, active_prop, **_kw):
+        assert hasattr(self.bpy.types, list_type)
+        assert prop in data.bl_rna.properties and active_prop in active_data.bl_rna.properties
+        self.log.append(("list", prop))
+
+    def progress(self, **kw):
+        self.log.append(("progress", kw["factor"]))
+
+    def label(self, **kw):
+        self.log.append(("label", kw.get("text", "")))
+
+    def _nested(self, *_args, **_kw):
+        return self
+
+    row = column = box = split = _nested
+
+
+def _draw_all(bpy, addon):
+    import importlib
+
+    ui = importlib.import_module(f"{addon.__name__}.roifmap_addon.ui")
+    log = []
+    props = bpy.context.scene.roifmap
+    for cls in ui.CLASSES:
+        if hasattr(cls, "draw_item"):
+            for item in props.targets:
+                cls.draw_item(None, bpy.context, FakeLayout(bpy, log), props, item, 0, props, "targets_index", 0)
+        else:
+            cls.draw(type("PanelStandIn", (), {"layout": FakeLayout(bpy, log)})(), bpy.context)
+    return log
+
+
+def test_every_panel_draws_existing_properties_and_operators(bpy, addon, scene, roi_faces):
+    log = _draw_all(bpy, addon)
+    assert ("operator", "roifmap.refine_and_transfer") in log
+    assert ("operator", "roifmap.clear_results") in log
+    assert ("operator", "roifmap.show_colormap") in log
+    assert ("list", "targets") in log
+    assert log.count(("prop", "object")) == 2  # one row per target
+    assert ("label", f"{len(roi_faces)} ROI faces on reference") in log
+    drawn = {name for kind, name in log if kind == "prop"}
+    assert {"reference", "partial", "cclb_k", "lmh_k", "cclb_m", "lmh_m", "lmh_mu", "lmh_eta"} <= drawn
+    assert {"partial_iters", "roi_transfer", "write_mode", "out_roi_group", "out_confidence"} <= drawn
+
+
+def test_the_panel_shows_a_progress_bar_while_running(bpy, addon, scene):
+    state = bpy.context.window_manager.roifmap_state
+    state.running, state.progress, state.message = True, 0.4, "pairwise maps"
+    log = _draw_all(bpy, addon)
+    assert ("progress", pytest.approx(0.4)) in log
+    assert ("operator", "roifmap.refine_and_transfer") not in log
+    state.running = False

@@ -1,0 +1,136 @@
+"""The ROI: an Edit Mode face selection stored on the reference, kept through mode changes, undo and saving,
+shown back by Select ROI; or made from a vertex group; bad requests leave the stored ROI as it was."""
+
+import numpy as np
+import pytest
+from addon_helpers import add_mesh
+
+pytestmark = pytest.mark.bpy
+
+
+def _edit_select(bpy, obj, faces: np.ndarray) -> None:
+    """Enter Edit Mode on `obj` and select exactly `faces` (ids), in face select mode."""
+    import bmesh  # importable once bpy is
+
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.context.tool_settings.mesh_select_mode = (False, False, True)
+    bm = bmesh.from_edit_mesh(obj.data)
+    wanted = set(faces.tolist())
+    for f in bm.faces:
+        f.select_set(f.index in wanted)
+    bmesh.update_edit_mesh(obj.data)
+
+
+def _stored(obj) -> np.ndarray:
+    """Face ids flagged in the stored ROI attribute, read from Object Mode data."""
+    attr = obj.data.attributes["roifmap_roi_faces"]
+    values = np.zeros(len(obj.data.polygons), dtype=np.int32)
+    attr.data.foreach_get("value", values)
+    return np.flatnonzero(values)
+
+
+def _selected_faces(obj) -> np.ndarray:
+    sel = np.zeros(len(obj.data.polygons), dtype=bool)
+    obj.data.polygons.foreach_get("select", sel)
+    return np.flatnonzero(sel)
+
+
+@pytest.fixture
+def reference(bpy, collection):
+    ref = collection.shapes[0]
+    obj = add_mesh(bpy, "reference", ref.vertices, ref.faces)
+    bpy.context.scene.roifmap.reference = obj
+    return obj
+
+
+def test_edit_mode_selection_is_stored_and_survives_modes_undo_and_saving(bpy, api, reference, roi_faces, tmp_path):
+    _edit_select(bpy, reference, roi_faces)
+    bpy.ops.ed.undo_push(message="selection")
+    bpy.ops.roifmap.set_roi_from_selection("EXEC_DEFAULT", True)
+    assert reference.mode == "EDIT"  # the operator leaves the user in Edit Mode
+    np.testing.assert_array_equal(api.roi_faces(reference), roi_faces)  # read from the live edit mesh
+
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(_stored(reference), roi_faces)
+
+    # a later undoable step, undone, keeps the ROI; undoing the Set ROI step itself removes it
+    bpy.ops.ed.undo_push(message="before cube")
+    bpy.ops.mesh.primitive_cube_add()
+    bpy.ops.ed.undo_push(message="cube")
+    bpy.ops.ed.undo()
+    reference = bpy.data.objects["reference"]
+    assert "Cube" not in bpy.data.objects
+    np.testing.assert_array_equal(_stored(reference), roi_faces)
+
+    path = tmp_path / "roi.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    reference = bpy.data.objects["reference"]
+    np.testing.assert_array_equal(_stored(reference), roi_faces)
+    assert bpy.context.scene.roifmap.reference == reference
+
+
+def test_select_roi_shows_the_stored_roi_back(bpy, api, reference, roi_faces):
+    _edit_select(bpy, reference, roi_faces)
+    bpy.ops.roifmap.set_roi_from_selection()
+    bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert len(_selected_faces(reference)) == len(reference.data.polygons)
+
+    bpy.ops.roifmap.select_roi()
+    assert reference.mode == "EDIT"  # Select ROI on the active reference opens Edit Mode to show it
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(_selected_faces(reference), roi_faces)
+    # vertices selected are exactly those of the ROI faces
+    sel_v = np.zeros(len(reference.data.vertices), dtype=bool)
+    reference.data.vertices.foreach_get("select", sel_v)
+    expected = np.unique(np.array([list(reference.data.polygons[f].vertices) for f in roi_faces]))
+    np.testing.assert_array_equal(np.flatnonzero(sel_v), expected)
+
+    # the same inside Edit Mode, from another selection
+    _edit_select(bpy, reference, np.arange(5))
+    assert api.select_roi(reference) == len(roi_faces)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(_selected_faces(reference), roi_faces)
+
+
+def test_empty_selection_is_refused_and_keeps_the_stored_roi(bpy, api, reference, roi_faces):
+    _edit_select(bpy, reference, roi_faces)
+    bpy.ops.roifmap.set_roi_from_selection()
+    _edit_select(bpy, reference, np.zeros(0, dtype=int))
+    with pytest.raises(RuntimeError, match="no faces selected"):
+        bpy.ops.roifmap.set_roi_from_selection()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(_stored(reference), roi_faces)
+
+
+def test_select_roi_without_a_stored_roi_reports(bpy, reference):
+    with pytest.raises(RuntimeError, match="has no stored ROI"):
+        bpy.ops.roifmap.select_roi()
+
+
+def test_roi_from_a_vertex_group_takes_the_faces_wholly_inside(bpy, api, reference, collection):
+    ref = collection.shapes[0]
+    inside = ref.vertices[:, 1] > 0.6  # the left side of the creature: arm_l
+    group = reference.vertex_groups.new(name="left")
+    group.add(np.flatnonzero(inside).tolist(), 1.0, "REPLACE")
+    bpy.context.scene.roifmap.roi_vertex_group = "left"
+    bpy.ops.roifmap.set_roi_from_vertex_group()
+    expected = np.flatnonzero(inside[ref.faces].all(axis=1))
+    assert len(expected) > 0
+    np.testing.assert_array_equal(_stored(reference), expected)
+
+    bpy.context.scene.roifmap.roi_vertex_group = "missing"
+    with pytest.raises(RuntimeError, match="no vertex group 'missing'"):
+        bpy.ops.roifmap.set_roi_from_vertex_group()
+    np.testing.assert_array_equal(_stored(reference), expected)
+
+
+def test_roi_on_a_non_mesh_reference_is_refused(bpy, api):
+    empty = bpy.data.objects.new("empty", None)
+    bpy.context.scene.collection.objects.link(empty)
+    with pytest.raises(api.RoifmapError, match="empty is a empty object, not a mesh"):
+        api.set_roi_from_selection(empty)
