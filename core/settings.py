@@ -59,7 +59,11 @@ class Settings:
       lmh_mu, lmh_eta: locality and orthogonality weights, read as lmh_mode says ("auto" uses lmh_eta as in
         "relative" and searches mu).
       lmh_mass_target: mean ROI mass fraction the "auto" mode aims for.
-      cycle_weights: CCLB edge weights, "icsm" (cycle-consistency, correct composition order) or "adjacency".
+      cycle_weights: CCLB edge weights, "adjacency" (1 on every edge, default) or "icsm" (pyFM's
+        cycle-consistency weights, with the correct composition order). icsm's linear program blames as few
+        edges as it can, so an edge shared by two bad triangles is switched off even when it is the good one:
+        on a generated partial collection it turned off the one accurate edge pair (ROI error 0.22 vs 0.018
+        with adjacency), and the dossier's noisy-network test also favours adjacency (§23).
       latent_beta: weight of the local (LMH) block against the global block in the pointwise recovery.
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
@@ -100,7 +104,7 @@ class Settings:
     lmh_mu: float = 30.0
     lmh_eta: float = 1e4
     lmh_mass_target: float = 0.95
-    cycle_weights: str = "icsm"
+    cycle_weights: str = "adjacency"
     latent_beta: float = 1.0
     seed: int = 0
 
