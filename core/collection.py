@@ -237,12 +237,13 @@ def refine_collection(
     report(0.9, "consistent latent bases")
     k = settings.cclb_k
     bases = [m.basis(k) for m in members]
-    fms_global = _functional_maps(refined, [b[1] for b in bases], [b[2] for b in bases])
+    network = _network_maps(refined, members, partial)
+    fms_global = _functional_maps(network, [b[1] for b in bases], [b[2] for b in bases])
     global_cclb = consistent_latent_basis(fms_global, [b[0] for b in bases], settings.cclb_m,
                                           weights=settings.cycle_weights)
     emb_global = [latent_embedding(b[1], y) for b, y in zip(bases, global_cclb.Y, strict=True)]
     with_roi = [i for i in range(n) if local[i] is not None]
-    local_edges = {e: p for e, p in refined.items() if e[0] in with_roi and e[1] in with_roi}
+    local_edges = {e: p for e, p in network.items() if e[0] in with_roi and e[1] in with_roi}
     emb_roi, local_cclb = _local_embeddings(members, local, with_roi, local_edges, emb_global, settings, warnings)
     timings["cclb"] = time.perf_counter() - t
 
@@ -523,6 +524,15 @@ def _local_harmonics(member: _Shape, roi: np.ndarray, settings: Settings) -> tup
         },
     }
     return harmonics, info
+
+
+def _network_maps(refined, members, partial: bool) -> dict[tuple[int, int], np.ndarray]:
+    """The vertex maps the CCLB networks are built from. In a partial collection only part -> full maps:
+    a map from the full shape into a part is arbitrary where the part has no counterpart, and the
+    functional map it pulls back (part -> full) would tie the latent functions there to noise."""
+    if not partial:
+        return refined
+    return {(i, j): p2p for (i, j), p2p in refined.items() if _part_and_full(members, i, j)[0] == i}
 
 
 def _functional_maps(vertex_maps, evecs, masses) -> dict[tuple[int, int], np.ndarray]:
