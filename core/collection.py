@@ -19,7 +19,7 @@ import numpy as np
 from .cclb import consistent_latent_basis, latent_embedding, latent_p2p
 from .lmh import LocalHarmonics, auto_localized_harmonics, lmh_weights, localized_harmonics
 from .maps import fm_from_p2p, invert_p2p
-from .mesh import CleanMesh, MeshReport, face_areas, p2p_from_user, p2p_to_user
+from .mesh import CleanMesh, MeshError, MeshReport, face_areas, p2p_from_user, p2p_to_user
 from .pairwise import PreparedShape, match_pair, match_prepared, prepare_full_shape, prepare_shape, zoomout_samples
 from .partial import bidirectional_partial_zoomout, covered_vertices
 from .settings import Settings
@@ -27,6 +27,9 @@ from .spectra import Spectrum
 from .zoomout import zoomout
 
 STAGES = ("initial", "pairwise", "groupwise", "roi")
+# what a failing pair raises (bad geometry for the chain, a degenerate part, a solver breakdown): the pair is
+# dropped and reported, the rest of the collection goes on
+MATCH_ERRORS = (ValueError, np.linalg.LinAlgError, RuntimeError)
 
 
 class Cancelled(Exception):
@@ -77,13 +80,18 @@ class CollectionResult:
     roi_function(i) (N_i,) float in [0, 1]: the functional (low-pass) transfer of the reference's ROI.
     covered(i) (N_0,) bool or None: in a partial collection, the reference vertices with a counterpart on
     shape i.
+    failed: {i: reason} for the instances that could not be refined (invalid mesh, or no successful match
+    joining them to the reference); asking for their maps raises ValueError with the reason. The other
+    shapes are refined without them.
     diagnostics: timings per stage, warnings, per-shape ROI area in the user's units, the LMH weights and
     their ROI mass, CCLB weights, cycle costs and latent column norms.
     """
 
     names: list[str]
     edges: list[tuple[int, int]]
+    failed: dict[int, str]
     diagnostics: dict
+    _order: list[int]
     _maps: dict[str, dict[tuple[int, int], np.ndarray]]
     _roi_masks: list[np.ndarray]
     _roi_functions: list[np.ndarray]
@@ -97,9 +105,12 @@ class CollectionResult:
         return len(self.names)
 
     def _check_shape(self, i) -> int:
+        """The position of shape i in the refined arrays (failed shapes are left out of them)."""
         if not isinstance(i, (int, np.integer)) or not 0 <= i < self.n_shapes:
             raise IndexError(f"shape index must be an integer in [0, {self.n_shapes}), got {i!r}")
-        return int(i)
+        if int(i) in self.failed:
+            raise ValueError(f"{self.names[i]} was not refined: {self.failed[int(i)]}")
+        return self._order.index(int(i))
 
     def vertex_map(self, i: int, j: int, stage: str = "roi") -> np.ndarray:
         """(N_i,) int64: the vertex of shape j matched to each vertex of shape i at ``stage``."""
@@ -120,10 +131,15 @@ class CollectionResult:
             maps[(i, j)] = latent_p2p(emb[i], emb[j])
             return maps[(i, j)]
         if 0 not in (i, j):
+            name_i, name_j = self.names[self._order[i]], self.names[self._order[j]]
             raise ValueError(
                 f"stage {stage!r} answers the network's edges and pairs with the reference only; "
-                f"({self.names[i]} -> {self.names[j]}) is neither: use 'groupwise' or 'roi'"
+                f"({name_i} -> {name_j}) is neither: use 'groupwise' or 'roi'"
             )
+        if (i, j) not in self._paths:
+            name_i, name_j = self.names[self._order[i]], self.names[self._order[j]]
+            raise ValueError(f"stage {stage!r}: the network has no vertex maps leading from {name_i} to {name_j}; "
+                             "use 'groupwise' or 'roi'")
         path = self._paths[(i, j)]
         image = np.arange(len(self._roi_masks[i]), dtype=np.int64)
         for a, b in zip(path[:-1], path[1:], strict=True):
@@ -176,32 +192,50 @@ def refine_collection(
     warnings: list[str] = []
 
     t = time.perf_counter()
-    prepared = []
+    prepared, failed = {}, {}
     for i, shape in enumerate(shapes):
         report(0.15 * i / n, f"spectrum of {names[i]}")
         n_eigs = settings.partial_part_eigs if partial and i > 0 else settings.n_eigs
-        clean, spec = prepare_shape(shape, names[i], settings, max(n_eigs, settings.n_eigs))
-        warnings.extend(clean.notes)
-        prepared.append((clean, spec))
-    cleans = [clean for clean, _ in prepared]
+        try:
+            prepared[i] = prepare_shape(shape, names[i], settings, max(n_eigs, settings.n_eigs))
+        except MeshError as exc:
+            if i == 0:
+                raise  # without the reference there is nothing to refine
+            failed[i] = str(exc)
+            continue
+        warnings.extend(prepared[i][0].notes)
     area_0 = prepared[0][1].scale ** 2
-    members = [
-        _Shape(names[i], c.vertices, c.faces, c.report, spec, (spec.scale**2 / area_0) if partial else 1.0)
-        for i, (c, spec) in enumerate(prepared)
-    ]
+    members = {
+        i: _Shape(names[i], c.vertices, c.faces, c.report, spec, (spec.scale**2 / area_0) if partial else 1.0)
+        for i, (c, spec) in prepared.items()
+    }
+    cleans = {i: c for i, (c, _) in prepared.items()}
     roi_0 = _reference_roi(roi_faces, members[0], cleans[0])
     timings["spectra"] = time.perf_counter() - t
 
     t = time.perf_counter()
     if initial_maps is None:
-        edges = network_edges(n)
+        edges = [(i, j) for i, j in network_edges(n) if i in members and j in members]
         initial, refined, covered = _match_network(members, edges, partial, settings, report, warnings)
     else:
-        initial = _check_initial_maps(initial_maps, members, cleans)
-        edges = sorted(initial)
-        refined, covered = _refine_given(initial, members, partial, settings, report)
+        initial = _check_initial_maps(initial_maps, members, cleans, n, failed, warnings)
+        refined, covered = _refine_given(initial, members, partial, settings, report, warnings)
     timings["pairwise"] = time.perf_counter() - t
-    paths = _reference_paths(edges, n)
+    for i in sorted(set(members) - _reaching(list(refined), 0)):
+        failed[i] = "no successful vertex map joins it to the reference (see the warnings)"
+    if len(failed) == n - 1:
+        raise ValueError("no instance could be refined: " + "; ".join(f"{names[i]}: {r}" for i, r in failed.items()))
+    # from here on shapes are numbered by position among those refined
+    order = [i for i in range(n) if i not in failed]
+    position = {i: p for p, i in enumerate(order)}
+    members = [members[i] for i in order]
+    cleans = [cleans[i] for i in order]
+    names_in = [names[i] for i in order]
+    initial, refined = _renumbered(initial, position), _renumbered(refined, position)
+    covered = {position[i]: c for i, c in covered.items() if i in position}
+    edges = sorted(refined)
+    paths = _reference_paths(edges, len(order))
+    n = len(order)
 
     t = time.perf_counter()
     report(0.75, "ROI transfer")
@@ -214,7 +248,7 @@ def refine_collection(
         pointwise = roi_0[to_ref[i]]
         mask = pointwise if settings.roi_transfer == "pointwise" else roi_functions[i] >= 0.5
         if not mask.any() and roi_functions[i].max() >= 0.5:
-            warnings.append(f"{names[i]}: the pointwise ROI transfer is empty; used the functional transfer")
+            warnings.append(f"{names_in[i]}: the pointwise ROI transfer is empty; used the functional transfer")
             mask = roi_functions[i] >= 0.5
         roi_masks.append(mask)
     timings["roi_transfer"] = time.perf_counter() - t
@@ -223,13 +257,18 @@ def refine_collection(
     local: list[LocalHarmonics | None] = []
     shape_diag = []
     for i, member in enumerate(members):
-        report(0.78 + 0.1 * i / n, f"localized harmonics on {names[i]}")
+        report(0.78 + 0.1 * i / n, f"localized harmonics on {names_in[i]}")
         harmonics, info = _local_harmonics(member, roi_masks[i], settings)
         warnings.extend(info.pop("warnings"))
         local.append(harmonics)
         info["roi_area"] = float(face_areas(member.vertices, member.faces)[_faces_inside(member.faces, roi_masks[i])]
                                  .sum())
         info["roi_vertices"] = int(roi_masks[i].sum())
+        if covered.get(i) is not None:
+            fraction = float((covered[i] & roi_0).sum() / roi_0.sum())
+            info["roi_covered_fraction"] = fraction
+            if fraction < 0.5:
+                warnings.append(f"{names_in[i]}: this scan covers only {100 * fraction:.0f} % of the ROI")
         shape_diag.append(info)
     timings["lmh"] = time.perf_counter() - t
 
@@ -250,7 +289,7 @@ def refine_collection(
     t = time.perf_counter()
     maps = {"initial": dict(initial), "pairwise": dict(refined), "groupwise": {}, "roi": {}}
     for count, (i, j) in enumerate(edges):
-        report(0.93 + 0.07 * count / len(edges), f"latent vertex maps {names[i]} -> {names[j]}")
+        report(0.93 + 0.07 * count / len(edges), f"latent vertex maps {names_in[i]} -> {names_in[j]}")
         maps["groupwise"][(i, j)] = latent_p2p(emb_global[i], emb_global[j])
         maps["roi"][(i, j)] = latent_p2p(emb_roi[i], emb_roi[j])
     timings["recovery"] = time.perf_counter() - t
@@ -259,6 +298,7 @@ def refine_collection(
     diagnostics = {
         "timings": timings,
         "warnings": warnings,
+        "failed": {names[i]: reason for i, reason in failed.items()},
         "shapes": shape_diag,
         "global_cclb": _cclb_diagnostics(global_cclb),
         "local_cclb": None if local_cclb is None else _cclb_diagnostics(local_cclb),
@@ -266,8 +306,10 @@ def refine_collection(
     }
     return CollectionResult(
         names=names,
-        edges=edges,
+        edges=[(order[i], order[j]) for i, j in edges],
+        failed=failed,
         diagnostics=diagnostics,
+        _order=order,
         _maps=maps,
         _roi_masks=roi_masks,
         _roi_functions=roi_functions,
@@ -344,29 +386,32 @@ def _match_network(members, edges, partial, settings, report, warnings):
     ready: dict[int, PreparedShape] = {}
     for count, (i, j) in enumerate(pairs):
         report(0.15 + 0.6 * count / len(pairs), f"pairwise maps {members[j].name} <-> {members[i].name}")
-        if partial:
-            a, b = _part_and_full(members, i, j)
-            # the clean meshes: cleaning them again is the identity, so the maps come back on clean vertices
-            pm = match_pair((members[a].vertices, members[a].faces), (members[b].vertices, members[b].faces),
-                            settings=settings, partial=True, names=(members[a].name, members[b].name))
-            warnings.extend(w for w in pm.warnings if w not in warnings)
-            if b == 0:
-                covered[a] = pm.covered_b
-        else:
-            a, b = j, i
-            for x in (a, b):
-                if x not in ready:
-                    m = members[x]
-                    ready[x] = prepare_full_shape(m.vertices, m.faces, m.report, m.spectrum, settings)
-            pm = match_prepared(ready[a], ready[b], settings)
+        a, b = _part_and_full(members, i, j) if partial else (j, i)
+        try:
+            if partial:
+                # the clean meshes: cleaning them again is the identity, so the maps stay on clean vertices
+                pm = match_pair((members[a].vertices, members[a].faces), (members[b].vertices, members[b].faces),
+                                settings=settings, partial=True, names=(members[a].name, members[b].name))
+            else:
+                for x in (a, b):
+                    if x not in ready:
+                        m = members[x]
+                        ready[x] = prepare_full_shape(m.vertices, m.faces, m.report, m.spectrum, settings)
+                pm = match_prepared(ready[a], ready[b], settings)
+        except MATCH_ERRORS as exc:
+            warnings.append(f"matching {members[a].name} <-> {members[b].name} failed: {exc}")
+            continue
+        warnings.extend(w for w in pm.warnings if w not in warnings)
+        if partial and b == 0:
+            covered[a] = pm.covered_b
         initial[(a, b)], initial[(b, a)] = pm.initial_ab, pm.initial_ba
         refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
     return initial, refined, covered
 
 
-def _check_initial_maps(initial_maps, members, cleans) -> dict[tuple[int, int], np.ndarray]:
-    """The user's maps {(i, j): (N_user_i,) user vertex ids on j}, checked, as maps between the clean meshes."""
-    n = len(members)
+def _check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> dict[tuple[int, int], np.ndarray]:
+    """The user's maps {(i, j): (N_user_i,) user vertex ids on j}, checked, as maps between the clean meshes
+    (members, cleans: {i: ...} of the shapes that were prepared; maps touching a failed shape are dropped)."""
     if not isinstance(initial_maps, dict) or not initial_maps:
         raise ValueError("initial_maps must be a non-empty dict {(i, j): vertex ids on shape j, one per vertex of i}")
     out = {}
@@ -376,6 +421,9 @@ def _check_initial_maps(initial_maps, members, cleans) -> dict[tuple[int, int], 
         i, j = int(key[0]), int(key[1])
         if not (0 <= i < n and 0 <= j < n) or i == j:
             raise ValueError(f"initial_maps: key {key} must name two different shapes in [0, {n})")
+        if i in failed or j in failed:
+            warnings.append(f"initial_maps[{key}] is not used: shape {i if i in failed else j} failed")
+            continue
         p2p = np.asarray(value)
         n_i, n_j = len(cleans[i].from_user), len(cleans[j].from_user)
         if p2p.shape != (n_i,) or not np.issubdtype(p2p.dtype, np.integer):
@@ -386,20 +434,19 @@ def _check_initial_maps(initial_maps, members, cleans) -> dict[tuple[int, int], 
         if p2p.min() < 0 or p2p.max() >= n_j:
             raise ValueError(f"initial_maps[{key}]: vertex ids must lie in [0, {n_j}) ({members[j].name})")
         out[(i, j)] = p2p_from_user(p2p.astype(np.int64), cleans[i], cleans[j])
-    reached = _reachable(list(out), n, 0)
-    if len(reached) < n:
-        missing = [members[i].name for i in range(n) if i not in reached]
+    missing = [members[i].name for i in sorted(set(members) - _reachable(list(out), n, 0))]
+    if missing:
         raise ValueError(f"initial_maps: the network does not connect {', '.join(missing)} to the reference")
     return out
 
 
-def _refine_given(initial, members, partial, settings, report):
+def _refine_given(initial, members, partial, settings, report, warnings):
     """Pairwise refinement of the user's maps: ZoomOut per edge (full shapes) or Bidirectional Partial
     ZoomOut per pair (partial: the smaller shape is the part; a missing direction is the inversion)."""
     refined, covered = {}, {}
     if not partial:
         k0, k_final = settings.zoomout_k_init, settings.zoomout_k_final
-        samples = [zoomout_samples(m.vertices, settings) for m in members]
+        samples = {i: zoomout_samples(m.vertices, settings) for i, m in members.items()}
         for count, (i, j) in enumerate(sorted(initial)):
             report(0.15 + 0.6 * count / len(initial), f"ZoomOut {members[i].name} -> {members[j].name}")
             spec_i, spec_j = members[i].spectrum, members[j].spectrum
@@ -414,14 +461,20 @@ def _refine_given(initial, members, partial, settings, report):
         report(0.15 + 0.6 * count / len(pairs), f"partial ZoomOut {members[m].name} <-> {members[f].name}")
         p2p_mf = initial.get((m, f))
         p2p_fm = initial.get((f, m))
+        # a missing direction starts from the inversion (paper §3.1), recorded as that edge's initial map
         if p2p_mf is None:
-            p2p_mf = invert_p2p(p2p_fm, members[m].n, fill=settings.inversion_fill, seed=settings.seed)[0]
+            p2p_mf = initial[(m, f)] = invert_p2p(p2p_fm, members[m].n, fill=settings.inversion_fill,
+                                                  seed=settings.seed)[0]
         if p2p_fm is None:
-            p2p_fm = invert_p2p(p2p_mf, members[f].n, fill=settings.inversion_fill,
-                                vertices_i=members[f].vertices, seed=settings.seed)[0]
-        result = bidirectional_partial_zoomout(p2p_mf, p2p_fm, members[m].spectrum, members[f].spectrum,
-                                               k_full=settings.partial_k_full, n_iter=settings.partial_iters,
-                                               k_init=settings.partial_k_init)
+            p2p_fm = initial[(f, m)] = invert_p2p(p2p_mf, members[f].n, fill=settings.inversion_fill,
+                                                  vertices_i=members[f].vertices, seed=settings.seed)[0]
+        try:
+            result = bidirectional_partial_zoomout(p2p_mf, p2p_fm, members[m].spectrum, members[f].spectrum,
+                                                   k_full=settings.partial_k_full, n_iter=settings.partial_iters,
+                                                   k_init=settings.partial_k_init)
+        except MATCH_ERRORS as exc:
+            warnings.append(f"refining {members[m].name} <-> {members[f].name} failed: {exc}")
+            continue
         refined[(m, f)], refined[(f, m)] = result.p2p_mn, result.p2p_nm
         if f == 0:
             covered[m] = covered_vertices(result.p2p_mn, members[0].vertices, members[0].faces)
@@ -433,6 +486,25 @@ def _part_and_full(members, i: int, j: int) -> tuple[int, int]:
     if 0 in (i, j):
         return (j, i) if i == 0 else (i, j)
     return (i, j) if members[i].spectrum.scale < members[j].spectrum.scale else (j, i)
+
+
+def _renumbered(maps: dict, position: dict) -> dict:
+    """The maps between refined shapes, keyed by their positions."""
+    return {(position[i], position[j]): m for (i, j), m in maps.items() if i in position and j in position}
+
+
+def _reaching(edges, target: int) -> set[int]:
+    """Shapes with a directed path of vertex maps to ``target`` (what carrying the ROI over needs)."""
+    incoming: dict[int, list[int]] = {}
+    for i, j in edges:
+        incoming.setdefault(j, []).append(i)
+    seen, todo = {target}, [target]
+    while todo:
+        for a in incoming.get(todo.pop(), []):
+            if a not in seen:
+                seen.add(a)
+                todo.append(a)
+    return seen
 
 
 def _reachable(edges, n: int, start: int) -> set[int]:
@@ -468,7 +540,7 @@ def _reference_paths(edges, n: int) -> dict[tuple[int, int], list[int]]:
                     queue.append(b)
         for i in range(1, n):
             if i not in parent:
-                raise ValueError(f"the network has no directed path between shape {i} and the reference")
+                continue  # e.g. a user network of maps into the reference only: no path 0 -> i
             chain = [i]
             while chain[-1] != start:
                 chain.append(parent[chain[-1]])

@@ -92,13 +92,15 @@ def _solve_eigs(L: sp.csr_matrix, mass: np.ndarray, k: int, sigma: float, name: 
     """
     root = np.sqrt(mass)
     scaled = sp.diags(1.0 / root) @ L @ sp.diags(1.0 / root)
+    # a fixed start vector: ARPACK's own depends on the process's call history, which made runs differ
+    v0 = np.random.default_rng(0).standard_normal(len(mass))
     last_error: Exception | None = None
     for s in (sigma, 10 * sigma, 0.1 * sigma):
         try:
             # COLAMD, not MMD_AT_PLUS_A: the latter has less fill but its ordering takes minutes at 20k vertices
             lu = sla.splu(sp.csc_matrix(L - s * sp.diags(mass)), permc_spec="COLAMD")
             op = sla.LinearOperator(L.shape, matvec=lambda x, lu=lu: root * lu.solve(root * x), dtype=np.float64)
-            evals, psi = sla.eigsh(scaled, k=k, sigma=s, which="LM", OPinv=op, tol=1e-10)
+            evals, psi = sla.eigsh(scaled, k=k, sigma=s, which="LM", OPinv=op, tol=1e-10, v0=v0)
             return evals, psi / root[:, None]
         except (RuntimeError, sla.ArpackError) as exc:
             last_error = exc
