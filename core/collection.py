@@ -381,9 +381,10 @@ def _match_network(members, edges, partial, settings, report, warnings):
     as full and S_{i+1} as the part, we take the one of smaller area as the part (FSPM assumes the part is
     contained in the full shape, and a later scan can cover more).
     """
-    pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})
+    pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})  # the reference's pairs first
     initial, refined, covered = {}, {}, {}
     ready: dict[int, PreparedShape] = {}
+    fm_to_ref: dict[int, np.ndarray] = {}  # fitted fm_x0 of the reference's pairs
     for count, (i, j) in enumerate(pairs):
         report(0.15 + 0.6 * count / len(pairs), f"pairwise maps {members[j].name} <-> {members[i].name}")
         a, b = _part_and_full(members, i, j) if partial else (j, i)
@@ -397,7 +398,11 @@ def _match_network(members, edges, partial, settings, report, warnings):
                     if x not in ready:
                         m = members[x]
                         ready[x] = prepare_full_shape(m.vertices, m.faces, m.report, m.spectrum, settings)
-                pm = match_prepared(ready[a], ready[b], settings)
+                # a -> 0 -> b, with fm_0b ~ fm_b0^T (near-isometric): the fit of an instance pair starts there
+                start = fm_to_ref[b].T @ fm_to_ref[a] if a in fm_to_ref and b in fm_to_ref else None
+                pm = match_prepared(ready[a], ready[b], settings, fm_start=start)
+                if b == 0:
+                    fm_to_ref[a] = pm.fm_ab
         except MATCH_ERRORS as exc:
             warnings.append(f"matching {members[a].name} <-> {members[b].name} failed: {exc}")
             continue

@@ -240,6 +240,7 @@ def fit_functional_map(
     first_coefficient: float = 1.0,
     lap_mask: str = "resolvent",
     solver: str = "auto",
+    start: np.ndarray | None = None,
 ) -> np.ndarray:
     """Optimal functional map 1 -> 2, ``fm_12`` (k2, k1), for the energy of dossier §4.
 
@@ -248,7 +249,8 @@ def fit_functional_map(
     frozen at (first_coefficient, 0, ..., 0). ``lap_mask`` is the kind of :func:`laplacian_mask`.
     The energy is quadratic, so ``solver="direct"`` solves its normal equations exactly (Cholesky);
     ``"lbfgs"`` minimises it iteratively as pyFM does; ``"auto"`` picks direct up to
-    DIRECT_MAX_UNKNOWNS unknowns.
+    DIRECT_MAX_UNKNOWNS unknowns. ``start`` (k2, k1) is where L-BFGS starts (the energy is a convex quadratic,
+    so a start near the optimum only saves iterations); its first column is replaced by the frozen one.
     """
     k1, k2 = len(ops_1.evals), len(ops_2.evals)
     w = absolute_weights(ops_1, ops_2, weights)
@@ -282,7 +284,12 @@ def fit_functional_map(
             g[:, 0] = 0.0
             return e, g.ravel()
 
-        x, _, _ = fmin_l_bfgs_b(energy, fixed.ravel(), maxiter=15000)
+        x0 = fixed.copy()
+        if start is not None:
+            if start.shape != (k2, k1):
+                raise ValueError(f"start must have the functional map's shape {(k2, k1)}, got {start.shape}")
+            x0[:, 1:] = start[:, 1:]
+        x, _, _ = fmin_l_bfgs_b(energy, x0.ravel(), maxiter=15000)
         return x.reshape(k2, k1)
     if solver != "direct":
         raise ValueError(f"solver must be 'auto', 'direct' or 'lbfgs', got {solver!r}")

@@ -181,13 +181,21 @@ def match_pair(
     return maps_to_user(maps, clean_a, clean_b)
 
 
-def match_prepared(a: PreparedShape, b: PreparedShape, settings: Settings) -> PairMaps:
-    """match_pair on two prepared full shapes: fitted functional map, its vertex maps, refinement."""
+def match_prepared(
+    a: PreparedShape, b: PreparedShape, settings: Settings, fm_start: np.ndarray | None = None
+) -> PairMaps:
+    """match_pair on two prepared full shapes: fitted functional map, its vertex maps, refinement.
+
+    fm_start (k_b, k_a): optional guess of the fitted map a -> b, e.g. composed through a third shape; the
+    fit's optimum is the same, it is only reached in fewer iterations.
+    """
     t = time.perf_counter()
     spec_a, spec_b = a.spectrum, b.spectrum
     weights = FitWeights(settings.w_descr, settings.w_lap, settings.w_dcomm, settings.w_orient)
     # both constants are positive (sign convention) and of norm 1 on unit-area shapes
-    fm_ab = fit_functional_map(a.operators, b.operators, weights, first_coefficient=1.0, lap_mask=settings.lap_mask)
+    fm_ab = fit_functional_map(
+        a.operators, b.operators, weights, first_coefficient=1.0, lap_mask=settings.lap_mask, start=fm_start
+    )
     fm_ba = fm_ab.T  # near-isometric pairs: the inverse of an orthogonal map is its transpose
     initial_ba = p2p_from_fm(fm_ab, spec_a.evecs, spec_b.evecs)
     initial_ab = p2p_from_fm(fm_ba, spec_b.evecs, spec_a.evecs)
