@@ -188,7 +188,8 @@ def auto_localized_harmonics(
     mass_target: float = 0.95,
     eta_rel: float = 1e4,
     mu_rel_start: float | None = None,
-    mu_step: float = 2.0,
+    mu_step: float = 1.5,
+    search_down: bool = False,
     residual_target: float = 1e-3,
     max_solves: int = 8,
     vertices_per_function: float = 4.0,
@@ -198,12 +199,13 @@ def auto_localized_harmonics(
     """Localized harmonics with the smallest locality weight mu that keeps the mean ROI mass >= mass_target.
 
     Inputs as localized_harmonics, plus evals_global (K,), the unit-area eigenvalues of evecs_global: the
-    search runs over mu_rel = mu / lam_K (lam_K = evals_global[-1]) from mu_rel_start, stepping by mu_step
-    until the target is bracketed, then bisecting in log space until the bracket is narrower than a factor
-    1.5. The default start is Weyl's estimate of the K'-th Dirichlet eigenvalue of the ROI, 4 pi K' / area(ROI)
-    on the unit-area shape: the locality weight must dominate the energies of the wanted functions, and
-    on generated shapes the chosen mu came out 1.1-1.5 times that estimate, so 3 solves usually suffice
-    (a start of 30 lam_K with steps of 10 took 5).
+    search runs over mu_rel = mu / lam_K (lam_K = evals_global[-1]) from mu_rel_start up by factors mu_step
+    until the target is met. The default start is 1.5 times Weyl's estimate of the K'-th Dirichlet eigenvalue
+    of the ROI, 4 pi K' / area(ROI) on the unit-area shape: the locality weight must dominate the energies of
+    the wanted functions, and on generated shapes the smallest mu meeting the target came out 1.1-1.5 times
+    that estimate, so one solve usually suffices (a start of 30 lam_K with steps of 10 and a bisection took 5).
+    With search_down (or when the start already meets the target and a smaller mu is wanted) the search also
+    steps down until the target is bracketed, then bisects in log space to a bracket narrower than 1.5.
     The mean ROI mass is non-decreasing in mu (the sum of the K' smallest nu is concave in mu, by Ky Fan, and
     its derivative is the mass outside the ROI), so bisection is sound. eta starts at eta_rel * lam_K and is
     raised whenever max |Phi^T A Psi| exceeds residual_target (the residual falls like 1/eta; raising eta
@@ -247,7 +249,7 @@ def auto_localized_harmonics(
     best = None
     if mu_rel_start is None:
         roi_area = float(np.sum(mass * u))
-        mu_rel_start = float(np.clip(4.0 * np.pi * k_local / roi_area / lam[-1], *MU_REL_RANGE))
+        mu_rel_start = float(np.clip(1.5 * 4.0 * np.pi * k_local / roi_area / lam[-1], *MU_REL_RANGE))
     mu_rel = float(mu_rel_start)
     while len(search) < max_solves:
         lu = _factor(L, mass, u, mu_rel * lam[-1], sigma)
@@ -265,6 +267,8 @@ def auto_localized_harmonics(
         if hi is None:
             mu_rel *= mu_step
         elif lo is None:
+            if not search_down:
+                break
             mu_rel /= mu_step
         elif hi / lo > 1.5:
             mu_rel = float(np.sqrt(lo * hi))

@@ -129,7 +129,8 @@ def test_invariant_under_vertex_order_and_global_eigenvector_signs(spec, phi, ro
 def test_auto_meets_the_mass_target_with_the_smallest_mu_tried(spec, roi):
     k_global = 40
     res = auto_localized_harmonics(
-        spec.stiffness, spec.mass, spec.evecs[:, :k_global], spec.evals[:k_global], roi, 20, mass_target=0.95
+        spec.stiffness, spec.mass, spec.evecs[:, :k_global], spec.evals[:k_global], roi, 20, mass_target=0.95,
+        search_down=True,
     )
     assert res.k == 20 and res.warnings == []
     assert res.mean_roi_mass >= 0.95 and res.ortho_residual <= 1e-3
@@ -140,6 +141,16 @@ def test_auto_meets_the_mass_target_with_the_smallest_mu_tried(spec, roi):
     smaller = [s for s in res.search if s[0] < res.mu]
     assert smaller and all(s[2] < 0.95 for s in smaller)
     assert max(s[0] for s in smaller) >= res.mu / 1.5 * (1 - 1e-12)
+
+
+def test_auto_by_default_stops_at_the_first_mu_of_its_ladder_that_meets_the_target(spec, roi):
+    k_global = 40
+    res = auto_localized_harmonics(spec.stiffness, spec.mass, spec.evecs[:, :k_global], spec.evals[:k_global], roi, 20)
+    assert res.mean_roi_mass >= 0.95 and res.ortho_residual <= 1e-3
+    mus = [s[0] for s in res.search]
+    assert mus == sorted(mus) and res.mu == mus[-1]
+    assert all(s[2] < 0.95 for s in res.search[:-1])  # every rung below the chosen one missed
+    np.testing.assert_allclose(np.diff(np.log(np.unique(mus))), np.log(1.5))
 
 
 def test_auto_reduces_k_for_a_tiny_roi_and_says_so(shape, spec, phi):
