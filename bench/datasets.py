@@ -160,3 +160,86 @@ def load_pfarm_cut(pfarm_dir, cut, subject, n_full):
     if truth.max() >= n_full:
         raise DataFileError(f"{name}_{PFARM_FULL}.map: vertex id {truth.max()} beyond {n_full} full-shape vertices")
     return vertices, faces, truth
+
+
+def read_ply(path):
+    """Read a triangle mesh from an ASCII PLY file (x, y, z first among the vertex properties).
+
+    Polygons with more than 3 corners are split into triangle fans; binary PLY raises DataFileError.
+
+    Returns
+    -------
+    vertices : (N, 3) float64
+    faces : (F, 3) int64, 0-based
+    """
+    path = Path(path)
+    lines = path.read_text().splitlines()
+    if not lines or lines[0].strip() != "ply":
+        raise DataFileError(f"{path}: not a PLY file (missing ply header)")
+    counts, vertex_props, element = {}, [], None
+    try:
+        end = next(i for i, line in enumerate(lines) if line.strip() == "end_header")
+    except StopIteration as err:
+        raise DataFileError(f"{path}: no end_header line") from err
+    for line in lines[1:end]:
+        words = line.split()
+        if words[:1] == ["format"] and words[1:2] != ["ascii"]:
+            raise DataFileError(f"{path}: only ASCII PLY is read, got format {' '.join(words[1:])}")
+        if words[:1] == ["element"]:
+            element = words[1]
+            counts[element] = int(words[2])
+        elif words[:1] == ["property"] and element == "vertex":
+            vertex_props.append(words[-1])
+    if vertex_props[:3] != ["x", "y", "z"] or "face" not in counts:
+        raise DataFileError(f"{path}: expected vertex properties x y z first and a face element")
+    n_vertices, n_faces = counts["vertex"], counts["face"]
+    body = lines[end + 1 :]
+    try:
+        vertices = np.array([body[i].split()[:3] for i in range(n_vertices)], dtype=np.float64)
+        triangles = []
+        for line in body[n_vertices : n_vertices + n_faces]:
+            words = [int(w) for w in line.split()]
+            corners = words[1 : 1 + words[0]]
+            if len(corners) != words[0] or words[0] < 3:
+                raise DataFileError(f"{path}: truncated or degenerate face list")
+            triangles.extend((corners[0], corners[i], corners[i + 1]) for i in range(1, len(corners) - 1))
+    except (IndexError, ValueError) as err:
+        if isinstance(err, DataFileError):
+            raise
+        raise DataFileError(f"{path}: malformed PLY body ({err})") from err
+    faces = np.array(triangles, dtype=np.int64).reshape(-1, 3)
+    if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
+        raise DataFileError(f"{path}: face index out of range [0, {n_vertices})")
+    return vertices, faces
+
+
+def numbered_shapes(folder, prefix, suffix):
+    """Names `{prefix}{k}` of the files `{prefix}{k}{suffix}` in `folder`, sorted by the number k
+    (e.g. cactus0, cactus1, ..., cactus18; cat0, ..., cat10)."""
+    numbers = []
+    for path in Path(folder).glob(f"{prefix}*{suffix}"):
+        digits = path.name[len(prefix) : len(path.name) - len(suffix)]
+        if digits.isdigit():
+            numbers.append(int(digits))
+    return [f"{prefix}{k}" for k in sorted(numbers)]
+
+
+def read_camel_maps(camel_dir, n_vertices):
+    """The noisy maps of `camel_gallop/noisy_maps`: `{(a, b): (N_a,) int64}` with 0-based pose indices.
+
+    File `A_to_B` (1-based pose numbers) holds one line per vertex of pose A, the 0-based vertex of pose B:
+    the vertex map from pose A - 1 to pose B - 1 in 0-based indices. `n_vertices[i]` is the vertex count of
+    0-based pose i, used to check each file.
+    """
+    maps = {}
+    for path in sorted((Path(camel_dir) / "noisy_maps").glob("*_to_*")):
+        a, b = (int(x) - 1 for x in path.name.split("_to_"))
+        if not (0 <= a < len(n_vertices) and 0 <= b < len(n_vertices)):
+            raise DataFileError(f"{path}: pose numbers outside 1..{len(n_vertices)}")
+        p2p = read_map(path)
+        if len(p2p) != n_vertices[a] or p2p.max() >= n_vertices[b]:
+            raise DataFileError(
+                f"{path}: expected {n_vertices[a]} rows (vertices of pose {a + 1}) with ids below {n_vertices[b]}"
+            )
+        maps[(a, b)] = p2p
+    return maps

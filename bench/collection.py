@@ -1,0 +1,515 @@
+"""Bench: groupwise refinement with an ROI focus (`core.refine_collection`) in the form of the seed paper's Table 2.
+
+Three shared collections (read in place, see `../shared/data/README.md`), shape 0 the reference:
+- `camel_gallop`: 10 poses, pose 1 the reference, its 30 noisy maps passed as `initial_maps` (the network of
+  pyFM's functional-map-network example). No truth: scored by the 2-cycle error a -> b -> a over the 30 maps
+  (seed Table 2, dossier §16), geodesic on pose a in % of its bounding-box diagonal, all vertices and ROI
+  vertices (`result.roi_mask(a)`, the same mask for every row).
+- `cactus` (same connectivity: truth = identity) and the `tosca_5k` cats (`.vts` truth): automatic initial
+  maps (the network of paper Fig. 2). Error of `vertex_map(i, 0, stage)` against the truth, geodesic on the
+  reference, in % of its bbox diagonal and / sqrt(its area), over all truth rows and over the ROI rows (the
+  rows whose reference vertex lies in the reference ROI: the reference ROI pulled back through the truth).
+Rows: our stages (initial, pairwise, groupwise, roi) and pyFM's consistent ZoomOut (`pyFM.FMN`, pyfmaps) on the
+same initial maps and network edges, with the settings of pyFM's camel example notebook; on the camel also
+pyFM's pairwise ZoomOut, and our groupwise and roi stages at the default CCLB sizes (the main rows there use
+pyFM's final sizes K = 80, M = 72). Targets are printed as PASS/FAIL, not asserted; the exit status is 0.
+
+    .venv/bin/python bench/collection.py [--data ../shared/data] [--only camel|cactus|cats] [--shapes N]
+                                         [--quick] [--geodesic graph|heat] [--json out/collection.json]
+"""
+
+import argparse
+import importlib.metadata
+import json
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO_ROOT))
+
+from bench.datasets import (  # noqa: E402
+    DEFAULT_DATA_DIR,
+    load_faust_shape,
+    numbered_shapes,
+    read_camel_maps,
+    read_off,
+    read_ply,
+)
+from core import Settings, refine_collection  # noqa: E402
+from core.evaluate import cycle_error, normalization_scale, pointwise_geodesic_error  # noqa: E402
+from core.sampling import farthest_point_sampling  # noqa: E402
+from core.spectra import clear_cache  # noqa: E402
+from core.synthetic import ball_roi_faces  # noqa: E402
+
+# pyFM's functional-map-network example notebook (examples/functional_map_network/FMN_base.ipynb): maps of
+# size 30 from the pointwise maps, then zoomout_refine(nit=10, step=5, subsample=3000, isometric=True,
+# weight_type="icsm", cclb_ratio=0.9, n_jobs=1), i.e. consistent ZoomOut 30 -> 80.
+PYFM_K_INIT = 30
+PYFM_STEP = 5
+PYFM_NIT = 10
+PYFM_K_FINAL = PYFM_K_INIT + PYFM_NIT * PYFM_STEP
+PYFM_SUBSAMPLE = 3000
+PYFM_CCLB_RATIO = 0.9
+# ROI: the edge-graph geodesic ball around a named reference vertex holding this share of the area
+ROI_AREA_FRACTION = 0.08
+TIME_RATIO_TARGET = 1.0 / 3.0
+ALL_VERTEX_SLACK = (1.05, 0.002)  # "roi" all-vertex error <= 1.05 x groupwise + 0.002 (/ sqrt(area))
+QUICK_SHAPES = 5
+QUICK_EVERY = 4  # --quick scores every 4th vertex (camel) or truth row (cactus, cats)
+OUR_STAGES = ("initial", "pairwise", "groupwise", "roi")
+LABELS = {
+    "initial": "initial",
+    "pairwise": "pairwise",
+    "groupwise": "groupwise",
+    "roi": "roi (ours)",
+    "pyfm_czo": "pyFM consistent ZO",
+    "pyfm_zoomout": "pyFM pairwise ZO",
+}
+
+
+class Collection:
+    """One loaded collection: names, shapes [(V (N_i, 3), F (F_i, 3))], optional initial maps
+    {(i, j): (N_i,) vertex ids on j}, optional truth rows [(m,) per shape, row k matching across shapes],
+    the ROI rule (a sentence) and its center vertex on the reference, our Settings, and optional extra
+    Settings whose groupwise and roi stages are shown as extra rows (same ROI, same initial maps)."""
+
+    def __init__(self, key, names, shapes, roi_rule, roi_center, settings, initial_maps=None, truth_rows=None,
+                 extra_settings=None):
+        self.key, self.names, self.shapes = key, names, shapes
+        self.roi_rule, self.roi_center, self.settings = roi_rule, int(roi_center), settings
+        self.initial_maps, self.truth_rows, self.extra_settings = initial_maps, truth_rows, extra_settings
+
+
+def load_camel(data_dir):
+    """camel_gallop with its 30 noisy maps; None when absent.
+
+    Our ZoomOut runs 30 -> 80 and our global CCLB has pyFM's final sizes (K = 80, M = int(0.9 x 80) = 72), so
+    both latent bases resolve the same frequencies; the default sizes (K = 40, M = 30) are the extra rows.
+    """
+    folder = data_dir / "camel_gallop"
+    if not folder.is_dir():
+        return None
+    names = [f"camel-gallop-{k:02d}" for k in range(1, 11)]
+    shapes = [read_off(folder / f"{name}.off") for name in names]
+    maps = read_camel_maps(folder, [len(V) for V, _ in shapes])
+    V = shapes[0][0]
+    # y is up and the head points to +z in these files: the snout tip is the farthest vertex up and forward
+    center = int(np.argmax(V[:, 1] + V[:, 2]))
+    defaults = Settings(zoomout_k_init=PYFM_K_INIT, zoomout_k_final=PYFM_K_FINAL)
+    settings = replace(defaults, cclb_k=PYFM_K_FINAL, cclb_m=int(PYFM_CCLB_RATIO * PYFM_K_FINAL))
+    rule = "head: ball around the snout tip, argmax(y + z) on camel-gallop-01 (y up, head towards +z)"
+    return Collection("camel", names, shapes, rule, center, settings, initial_maps=maps, extra_settings=defaults)
+
+
+def load_cactus(data_dir, n_shapes):
+    """The first n_shapes cactus poses (cactus0 the reference), truth = identity; None when absent."""
+    folder = data_dir / "cactus"
+    if not folder.is_dir():
+        return None
+    names = numbered_shapes(folder, "cactus", ".ply")[:n_shapes]
+    shapes = [read_ply(folder / f"{name}.ply") for name in names]
+    rows = [np.arange(len(V)) for V, _ in shapes]
+    center = int(np.argmax(shapes[0][0][:, 1]))
+    rule = "arm: ball around the tip of the arm on the +y side, argmax(y) on cactus0 (trunk along z)"
+    return Collection("cactus", names, shapes, rule, center, Settings(), truth_rows=rows)
+
+
+def load_cats(data_dir, n_shapes):
+    """The first n_shapes TOSCA cats (cat0 the reference) with their .vts truth; None when absent."""
+    folder = data_dir / "tosca_5k"
+    if not folder.is_dir():
+        return None
+    names = numbered_shapes(folder, "cat", ".off")[:n_shapes]
+    loaded = [load_faust_shape(folder, name) for name in names]
+    shapes = [(V, F) for V, F, _ in loaded]
+    rows = [r for _, _, r in loaded]
+    # the tail runs along +y, the head is at -y: the nose tip is the vertex of smallest y
+    center = int(np.argmin(shapes[0][0][:, 1]))
+    rule = "head: ball around the nose tip, argmin(y) on cat0 (tail along +y, z up)"
+    return Collection("cats", names, shapes, rule, center, Settings(), truth_rows=rows)
+
+
+def run_ours(col, roi_faces, settings):
+    """refine_collection on the collection, cold spectra cache; returns (result, wall seconds)."""
+    clear_cache()
+    t = time.perf_counter()
+    result = refine_collection(col.shapes, roi_faces, initial_maps=col.initial_maps, settings=settings,
+                               names=col.names)
+    return result, time.perf_counter() - t
+
+
+def pyfm_meshes(shapes, k):
+    """pyFM TriMesh of each shape as in its example (area-normalised, centred, intrinsic Laplacian), k
+    eigenpairs; returns (meshes, seconds)."""
+    from pyFM.mesh import TriMesh
+
+    t = time.perf_counter()
+    meshes = [TriMesh(V, F, area_normalize=True, center=True).process(k=k, intrinsic=True) for V, F in shapes]
+    return meshes, time.perf_counter() - t
+
+
+def run_pyfm_network(meshes, vertex_maps):
+    """pyFM's consistent ZoomOut on the network of vertex_maps {(i, j): (N_i,) ids on j}.
+
+    pyFM keys are reversed: its maps[(j, i)] is the functional map from j to i (size 30), the pull-back by
+    our vertex map i -> j, and after the final CCLB its p2p[(j, i)] is again our vertex map i -> j.
+    Returns ({(i, j): (N_i,) int64}, seconds): subsample, FM conversion, zoomout_refine, final CCLB and
+    vertex maps.
+    """
+    from pyFM.FMN import FMN
+    from pyFM.spectral import mesh_p2p_to_FM
+
+    t = time.perf_counter()
+    # pyFM's own subsample (FMN.compute_subsample: Euclidean farthest points) starts at an unseeded random
+    # vertex; the same sampling with a seeded start keeps the row reproducible
+    subsample = np.stack([farthest_point_sampling(m.vertices, PYFM_SUBSAMPLE, seed=0) for m in meshes])
+    fms = {(j, i): mesh_p2p_to_FM(p2p, meshes[j], meshes[i], dims=PYFM_K_INIT) for (i, j), p2p in vertex_maps.items()}
+    network = FMN(meshes)
+    network.set_maps(fms)
+    network.zoomout_refine(nit=PYFM_NIT, step=PYFM_STEP, subsample=subsample, isometric=True,
+                           weight_type="icsm", cclb_ratio=PYFM_CCLB_RATIO, n_jobs=1, equals_id=False)
+    # zoomout_refine leaves refined functional maps (size 80); read vertex maps off their CCLB, as the example
+    network.compute_CCLB(m=int(PYFM_CCLB_RATIO * network.M), verbose=False)
+    network.compute_p2p(complete=True, n_jobs=1)
+    out = {(i, j): np.asarray(network.p2p[(j, i)], dtype=np.int64) for (i, j) in vertex_maps}
+    return out, time.perf_counter() - t
+
+
+def run_pyfm_pairwise(meshes, vertex_maps):
+    """pyFM's ZoomOut 30 -> 80 on each vertex map alone (dense); returns ({(i, j): (N_i,)}, seconds)."""
+    from pyFM.refine.zoomout import mesh_zoomout_refine_p2p
+
+    t = time.perf_counter()
+    out = {}
+    for (i, j), p2p in vertex_maps.items():
+        # mesh1 = j, mesh2 = i: p2p_21 is the map i -> j, and so is the refined p2p_21 it returns
+        _, refined = mesh_zoomout_refine_p2p(p2p, meshes[j], meshes[i], PYFM_K_INIT, nit=PYFM_NIT, step=PYFM_STEP,
+                                             return_p2p=True, n_jobs=1)
+        out[(i, j)] = np.asarray(refined, dtype=np.int64)
+    return out, time.perf_counter() - t
+
+
+def sizes(settings):
+    """The global CCLB sizes of a Settings, as a row label: "[K 80, M 72]"."""
+    return f"[K {settings.cclb_k}, M {settings.cclb_m}]"
+
+
+def score_cycles(col, maps_by_row, roi_masks, method, every):
+    """2-cycle errors a -> b -> a of every map (a, b) whose reverse exists, in % of bbox diagonal of pose a.
+
+    maps_by_row: {row: {(a, b): (N_a,)}}; roi_masks[a] (N_a,) bool. Every `every`-th vertex is scored.
+    Returns {row: {"a->b": {"all": %, "roi": %}}}; cycles are grouped by start pose so that each pose's
+    geodesic rows are solved once.
+    """
+    edges = sorted(e for e in col.initial_maps if (e[1], e[0]) in col.initial_maps)
+    out = {row: {} for row in maps_by_row}
+    for a in range(len(col.shapes)):
+        V, F = col.shapes[a]
+        sample = np.zeros(len(V), dtype=bool)
+        sample[::every] = True
+        for row, maps in maps_by_row.items():
+            for b in (j for i, j in edges if i == a):
+                cycle = [a, b, a]
+                out[row][f"{a}->{b}"] = {
+                    "all": cycle_error(maps, cycle, V, F, mask=sample, method=method),
+                    "roi": cycle_error(maps, cycle, V, F, mask=sample & roi_masks[a], method=method),
+                }
+    return out
+
+
+def score_truth(col, maps_by_row, roi_0, method, every):
+    """Error of each map i -> 0 against the truth, geodesic on the reference.
+
+    maps_by_row: {row: {i: (N_i,) ids on shape 0}}; roi_0 (N_0,) bool. ROI rows are the truth rows whose
+    reference vertex lies in roi_0. Returns {row: {name_i: {"bbox_all", "bbox_roi" (%), "area_all",
+    "area_roi" (/ sqrt(area))}}}.
+    """
+    V0, F0 = col.shapes[0]
+    bbox = normalization_scale(V0, F0, "bbox_percent")
+    sqrt_area = normalization_scale(V0, F0, "sqrt_area")
+    truth_0 = col.truth_rows[0][::every]
+    in_roi = roi_0[truth_0]
+    out = {row: {} for row in maps_by_row}
+    for i in range(1, len(col.shapes)):
+        rows_i = col.truth_rows[i][::every]
+        for row, maps in maps_by_row.items():
+            dist = pointwise_geodesic_error(V0, F0, maps[i][rows_i], truth_0, normalize=None, method=method)
+            out[row][col.names[i]] = {
+                "bbox_all": float(dist.mean() / bbox),
+                "bbox_roi": float(dist[in_roi].mean() / bbox),
+                "area_all": float(dist.mean() / sqrt_area),
+                "area_roi": float(dist[in_roi].mean() / sqrt_area),
+            }
+    return out
+
+
+def mean_scores(per_item):
+    """{row: {item: {column: value}}} -> {row: {column: mean over items}}."""
+    return {
+        row: {c: float(np.mean([v[c] for v in items.values()])) for c in next(iter(items.values()))}
+        for row, items in per_item.items()
+    }
+
+
+def run_collection(col, method, every, with_pyfm_pairwise):
+    """Every run and score of one collection; returns its JSON record."""
+    V0, F0 = col.shapes[0]
+    roi_faces = ball_roi_faces(V0, F0, col.roi_center, ROI_AREA_FRACTION)
+    print(f"\n== {col.key}: {len(col.shapes)} shapes ({', '.join(col.names)}), reference {col.names[0]}", flush=True)
+    print(f"ROI rule: {col.roi_rule}; center vertex {col.roi_center}, {ROI_AREA_FRACTION:.0%} of the area "
+          f"({len(roi_faces)} faces)", flush=True)
+
+    result, ours_wall = run_ours(col, roi_faces, col.settings)
+    timings = {k: float(v) for k, v in result.diagnostics["timings"].items()}
+    print(f"ours ({sizes(col.settings)}): {ours_wall:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in timings.items())
+          + ")", flush=True)
+    edge_maps = {e: result.vertex_map(*e, stage="initial") for e in result.edges}
+    meshes, pyfm_spectra = pyfm_meshes(col.shapes, PYFM_K_FINAL)
+    pyfm_maps, pyfm_network = run_pyfm_network(meshes, edge_maps)
+    print(f"pyFM consistent ZoomOut: spectra {pyfm_spectra:.1f} s, network {pyfm_network:.1f} s", flush=True)
+    seconds = {
+        "pairwise": timings["spectra"] + timings["pairwise"],
+        "groupwise": ours_wall,
+        "roi": ours_wall,
+        "pyfm_czo": pyfm_spectra + pyfm_network,
+    }
+    rows = {stage: {e: result.vertex_map(*e, stage=stage) for e in result.edges} for stage in OUR_STAGES}
+    labels = {row: LABELS[row] for row in rows}
+    for stage in ("groupwise", "roi"):
+        labels[stage] = f"{LABELS[stage]} {sizes(col.settings)}"
+    extra_timings = None if col.extra_settings is None else add_extra_rows(col, roi_faces, rows, labels, seconds)
+    rows["pyfm_czo"] = pyfm_maps
+    labels["pyfm_czo"] = LABELS["pyfm_czo"]
+    if with_pyfm_pairwise:
+        rows["pyfm_zoomout"], pyfm_pairwise = run_pyfm_pairwise(meshes, edge_maps)
+        seconds["pyfm_zoomout"] = pyfm_spectra + pyfm_pairwise
+        labels["pyfm_zoomout"] = LABELS["pyfm_zoomout"]
+        print(f"pyFM pairwise ZoomOut: {pyfm_pairwise:.1f} s", flush=True)
+
+    t = time.perf_counter()
+    if col.truth_rows is None:
+        masks = [result.roi_mask(i) for i in range(len(col.shapes))]
+        per_item = score_cycles(col, rows, masks, method, every)
+    else:
+        to_ref = {row: {i: maps[(i, 0)] for i in range(1, len(col.shapes))} for row, maps in rows.items()}
+        per_item = score_truth(col, to_ref, result.roi_mask(0), method, every)
+    scoring = time.perf_counter() - t
+    record = {
+        "shapes": col.names,
+        "roi": {"rule": col.roi_rule, "center_vertex": col.roi_center, "area_fraction": ROI_AREA_FRACTION,
+                "faces": int(len(roi_faces)), "roi_vertices": [int(result.roi_mask(i).sum()) for i in
+                                                               range(len(col.shapes))]},
+        "score": ("2-cycle error a->b->a, geodesic on a, % of bbox diagonal of a" if col.truth_rows is None else
+                  "error of vertex_map(i, 0) vs truth, geodesic on the reference: % of its bbox diagonal "
+                  "(bbox_*) and / sqrt(its area) (area_*)"),
+        "settings_ours": col.settings.as_dict(),
+        "settings_extra": None if col.extra_settings is None else col.extra_settings.as_dict(),
+        "labels": labels,
+        "edges": [list(e) for e in result.edges],
+        "per_item": per_item,
+        "mean": mean_scores(per_item),
+        "seconds": seconds,
+        "timings_ours": {"wall": ours_wall, **timings},
+        "timings_extra": extra_timings,
+        "timings_pyfm": {"spectra": pyfm_spectra, "network": pyfm_network,
+                         **({"pairwise": seconds["pyfm_zoomout"] - pyfm_spectra} if with_pyfm_pairwise else {})},
+        "scoring_seconds": scoring,
+        "lmh": result.diagnostics.get("shapes", []),
+        "warnings": result.diagnostics.get("warnings", []),
+    }
+    record["targets"] = targets(col, record)
+    return record
+
+
+def add_extra_rows(col, roi_faces, rows, labels, seconds):
+    """Run refine_collection with col.extra_settings and add its groupwise and roi stages as rows
+    "groupwise_extra" and "roi_extra" (in place); returns its wall time and diagnostics timings."""
+    extra, wall = run_ours(col, roi_faces, col.extra_settings)
+    print(f"ours ({sizes(col.extra_settings)}): {wall:.1f} s", flush=True)
+    for stage in ("groupwise", "roi"):
+        rows[f"{stage}_extra"] = {e: extra.vertex_map(*e, stage=stage) for e in extra.edges}
+        labels[f"{stage}_extra"] = f"{LABELS[stage]} {sizes(col.extra_settings)}"
+        seconds[f"{stage}_extra"] = wall
+    return {"wall": wall, **{k: float(v) for k, v in extra.diagnostics["timings"].items()}}
+
+
+def targets(col, record):
+    """The bench's pass/fail targets for one collection."""
+    mean = record["mean"]
+    if col.truth_rows is not None:
+        slack, offset = ALL_VERTEX_SLACK
+        bound = slack * mean["groupwise"]["area_all"] + offset
+        return {
+            "roi_below_groupwise_on_roi": bool(mean["roi"]["area_roi"] < mean["groupwise"]["area_roi"]),
+            "roi_below_pairwise_on_roi": bool(mean["roi"]["area_roi"] < mean["pairwise"]["area_roi"]),
+            "roi_all_within_groupwise_slack": bool(mean["roi"]["area_all"] <= bound),
+            "roi_all_bound": bound,
+        }
+    t = record["timings_ours"]
+    p = record["timings_pyfm"]
+    ratio = t["wall"] / (p["spectra"] + p["network"])
+    ratio_no_spectra = (t["wall"] - t["spectra"]) / p["network"]
+    return {
+        "groupwise_cycle_below_pyfm": bool(mean["groupwise"]["all"] <= mean["pyfm_czo"]["all"]),
+        "time_ratio": ratio,
+        "time_pass": bool(ratio <= TIME_RATIO_TARGET),
+        "time_ratio_without_spectra": ratio_no_spectra,
+        "time_pass_without_spectra": bool(ratio_no_spectra <= TIME_RATIO_TARGET),
+    }
+
+
+def print_record(key, record):
+    """Table 2 form (rows = methods, then methods on the ROI; columns = shapes), means, times, targets."""
+    verdict = {True: "PASS", False: "FAIL"}
+    per_item, mean, labels = record["per_item"], record["mean"], record["labels"]
+    cycles = "bbox_all" not in next(iter(mean.values()))
+    all_key, roi_key = ("all", "roi") if cycles else ("bbox_all", "bbox_roi")
+    if cycles:
+        # one column per start pose: the mean of its 2-cycles
+        starts = sorted({int(c.split("->")[0]) for c in next(iter(per_item.values()))})
+        columns = [f"P{a + 1}" for a in starts]
+
+        def cell(row, n, column):
+            values = [v[column] for c, v in per_item[row].items() if int(c.split("->")[0]) == starts[n]]
+            return float(np.mean(values))
+
+        print(f"\n{key}: mean 2-cycle error (%, bbox diagonal of the start pose), by start pose P1..P10 "
+              "(mean of its cycles)")
+    else:
+        names = list(next(iter(per_item.values())))
+        columns = [name.replace("cactus", "C").replace("cat", "C") for name in names]
+
+        def cell(row, n, column):
+            return per_item[row][names[n]][column]
+
+        print(f"\n{key}: mean error of shape i -> reference (%, bbox diagonal of the reference), by shape")
+    width = 7
+    print(f"{'':<30}" + "".join(f"{c:>{width}}" for c in columns) + f"{'mean':>{width + 1}}")
+    for suffix, column in (("", all_key), (" ROI", roi_key)):
+        for row in per_item:
+            line = f"{labels[row] + suffix:<30}" + "".join(
+                f"{cell(row, n, column):>{width}.3f}" for n in range(len(columns)))
+            print(line + f"{mean[row][column]:>{width + 1}.3f}")
+    if not cycles:
+        print(f"\n{key}: means / sqrt(area of the reference)")
+        print(f"{'':<30}{'all':>9}{'ROI':>9}")
+        for row in per_item:
+            print(f"{labels[row]:<30}{mean[row]['area_all']:>9.4f}{mean[row]['area_roi']:>9.4f}")
+    print(f"\n{key}: wall seconds (ours: refine_collection, spectra included; pairwise row = spectra + pairwise "
+          "stage; groupwise and roi come from the same call. pyFM: its spectra + its refinement)")
+    for row, sec in record["seconds"].items():
+        print(f"  {labels[row]:<28}{sec:>8.1f}")
+    t = record["timings_ours"]
+    print("  ours by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
+    if record["timings_extra"]:
+        print("  ours, extra rows, by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in record["timings_extra"].items()))
+    print("  pyFM by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in record["timings_pyfm"].items()))
+    lmh = [s["lmh"] for s in record["lmh"] if isinstance(s, dict) and s.get("lmh")]
+    if lmh:
+        def span(field, fmt):
+            return f"{min(s[field] for s in lmh):{fmt}}..{max(s[field] for s in lmh):{fmt}}"
+
+        print(f"  LMH weights per shape (unit area): mu {span('mu', '.3g')}, eta {span('eta', '.3g')}, mean ROI mass "
+              f"{span('mean_roi_mass', '.3f')}, K' {span('k', 'd')}, max |Phi^T A Psi| {span('ortho_residual', '.1e')}")
+    for w in record["warnings"]:
+        print(f"  warning: {w}")
+    tg = record["targets"]
+    print()
+    if cycles:
+        print(f"target {key}: groupwise cycle error {mean['groupwise']['all']:.3f} <= pyFM consistent ZoomOut "
+              f"{mean['pyfm_czo']['all']:.3f} : {verdict[tg['groupwise_cycle_below_pyfm']]}")
+        print(f"target {key}: time ours (refine_collection, spectra incl.) / pyFM (spectra + consistent ZoomOut) = "
+              f"{tg['time_ratio']:.3f} <= {TIME_RATIO_TARGET:.3f} : {verdict[tg['time_pass']]}")
+        print(f"target {key}: time without spectra on both sides = {tg['time_ratio_without_spectra']:.3f} <= "
+              f"{TIME_RATIO_TARGET:.3f} : {verdict[tg['time_pass_without_spectra']]}")
+    else:
+        r, g, p = (mean[s] for s in ("roi", "groupwise", "pairwise"))
+        print(f"target {key}: roi ROI error {r['area_roi']:.4f} < groupwise {g['area_roi']:.4f} : "
+              f"{verdict[tg['roi_below_groupwise_on_roi']]}")
+        print(f"target {key}: roi ROI error {r['area_roi']:.4f} < pairwise {p['area_roi']:.4f} : "
+              f"{verdict[tg['roi_below_pairwise_on_roi']]}")
+        print(f"target {key}: roi all-vertex error {r['area_all']:.4f} <= 1.05 x groupwise + 0.002 = "
+              f"{tg['roi_all_bound']:.4f} : {verdict[tg['roi_all_within_groupwise_slack']]}")
+
+
+def _versions():
+    out = {"numpy": np.__version__, "cpu_count": os.cpu_count()}
+    for package in ("pyfmaps", "scipy"):
+        try:
+            out[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            out[package] = None
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    default_data = Path(os.environ.get("ROIFMAP_DATA", DEFAULT_DATA_DIR))
+    parser.add_argument("--data", "--data-dir", type=Path, default=default_data,
+                        help="the shared data folder (default: $ROIFMAP_DATA or ../shared/data)")
+    parser.add_argument("--only", choices=("camel", "cactus", "cats"), help="run one collection")
+    parser.add_argument("--shapes", type=int, help="cactus and cats: first N shapes, reference included "
+                        "(default 10 cactus poses, all 11 cats); the camel's 30 maps fix its 10 poses")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"{QUICK_SHAPES} shapes for cactus and cats, no pyFM pairwise row, every "
+                        f"{QUICK_EVERY}th vertex / truth row scored (a smoke run: targets are indicative)")
+    parser.add_argument("--geodesic", choices=("graph", "heat"), default="graph",
+                        help="geodesics of core.evaluate for every row (graph = edge-graph Dijkstra, as the data "
+                        "README's pyFM figures)")
+    parser.add_argument("--json", type=Path, help="also write every figure to this JSON file")
+    args = parser.parse_args(argv)
+    if args.shapes is not None and args.shapes < 2:
+        parser.error("--shapes needs at least 2 (a reference and one instance)")
+    versions = _versions()
+    if versions["pyfmaps"] is None:
+        print("skipped: pyFM (pip package pyfmaps) is not installed; it is the reference of this bench")
+        return 0
+    every = QUICK_EVERY if args.quick else 1
+    n_cactus = args.shapes or (QUICK_SHAPES if args.quick else 10)
+    n_cats = args.shapes or (QUICK_SHAPES if args.quick else 11)
+    loaders = {
+        "camel": lambda: load_camel(args.data),
+        "cactus": lambda: load_cactus(args.data, n_cactus),
+        "cats": lambda: load_cats(args.data, n_cats),
+    }
+    load_start = os.getloadavg()
+    print(f"collection bench: data {args.data}; geodesics {args.geodesic}; pyFM {versions['pyfmaps']}; "
+          f"{os.cpu_count()} CPUs; load average {' '.join(f'{x:.2f}' for x in load_start)}", flush=True)
+    t_start = time.perf_counter()
+    records = {}
+    for key, load in loaders.items():
+        if args.only and key != args.only:
+            continue
+        col = load()
+        if col is None:
+            print(f"\nskipped: {key} not found under {args.data} (pass --data or set ROIFMAP_DATA)")
+            continue
+        records[key] = run_collection(col, args.geodesic, every, with_pyfm_pairwise=key == "camel" and not args.quick)
+        print_record(key, records[key])
+    wall = time.perf_counter() - t_start
+    load_end = os.getloadavg()
+    print(f"\ntotal wall time {wall:.0f} s; load average at the end {' '.join(f'{x:.2f}' for x in load_end)}")
+    if args.json:
+        out = {
+            "pyfm_settings": {"k_init": PYFM_K_INIT, "k_final": PYFM_K_FINAL, "step": PYFM_STEP,
+                              "subsample": PYFM_SUBSAMPLE, "cclb_ratio": PYFM_CCLB_RATIO, "weights": "icsm",
+                              "isometric": True, "eigenpairs": PYFM_K_FINAL, "laplacian": "intrinsic"},
+            "geodesic": args.geodesic,
+            "quick": args.quick,
+            "environment": {**versions, "load_start": list(load_start), "load_end": list(load_end)},
+            "collections": records,
+            "wall_seconds": wall,
+        }
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
