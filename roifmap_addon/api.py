@@ -135,7 +135,8 @@ class Job:
     shapes : (vertices (N_i, 3) world space, triangles (T_i, 3)) per shape
     roi_triangles : (R,) triangle ids on the reference; roi_vertices : (N_0,) bool, vertices of the ROI faces
     reference_colors : (N_0, 4) float32, the colormap the targets receive
-    failed : targets left out before the run, name -> reason (their data are untouched)
+    failed : targets left out before the run, name -> reason (their data are untouched, unless they share the
+             mesh of a shape that is refined)
     """
 
     names: list[str]
@@ -283,8 +284,11 @@ def _clashes(obj, outputs: OutputOptions) -> list[str]:
 def prepare(reference, targets, *, settings=None, partial: bool = False, outputs: OutputOptions | None = None) -> Job:
     """Check the input and read the geometry; changes nothing. RoifmapError on bad input.
 
-    Targets whose output names are taken by data roifmap did not create are left out (Job.failed) so the rest
-    can run; the run is refused when none is left.
+    The geometry is each object's base mesh (Edit Mode changes included), never the modifier result: the outputs
+    live on the base mesh's vertices; the report says when modifiers change the vertex count or move the vertices.
+    Targets whose output names are taken by data roifmap did not create, and targets sharing their mesh with the
+    reference or an earlier target (linked duplicates: one mesh, refined once), are left out (Job.failed) so the
+    rest can run; the run is refused when none is left.
     """
     outputs = outputs or OutputOptions()
     outputs.check()
@@ -303,16 +307,11 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
         if obj.name in seen:
             raise RoifmapError(f"{obj.name} is listed twice among the targets")
         seen.add(obj.name)
-    meshes = {}
     for obj in [reference, *targets]:
+        if obj.mode == "EDIT":  # Edit Mode changes reach the mesh only when flushed (notes §8.1)
+            obj.update_from_editmode()
         if len(obj.data.polygons) == 0:
             raise RoifmapError(f"{obj.name} has no faces")
-        if obj.data.name in meshes:
-            raise RoifmapError(
-                f"{obj.name} and {meshes[obj.data.name]} share the mesh '{obj.data.name}'; outputs live on the "
-                "mesh, so make one of them single-user (Object > Relations > Make Single User)"
-            )
-        meshes[obj.data.name] = obj.name
     roi_flags = mesh_io.read_roi(reference)
     if roi_flags is None or not roi_flags.any():
         raise RoifmapError(
@@ -323,19 +322,26 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
 
     warnings, failed = [], {}
     kept = []
+    first_user = {reference.data.session_uid: f"the reference {reference.name}"}
     for obj in targets:
-        if reasons := _clashes(obj, outputs):
+        if (user := first_user.get(obj.data.session_uid)) is not None:
+            failed[obj.name] = (
+                f"it shares the mesh '{obj.data.name}' with {user}, and outputs live on the mesh, so it is refined "
+                "once (make it single-user to refine it on its own: Object > Relations > Make Single User)"
+            )
+        elif reasons := _clashes(obj, outputs):
             failed[obj.name] = "; ".join(reasons) + " (choose other output names, or allow overwriting)"
         else:
+            first_user[obj.data.session_uid] = obj.name
             kept.append(obj)
     if outputs.write_reference:
         if reasons := _clashes(reference, outputs):
             raise RoifmapError(f"{reference.name}: " + "; ".join(reasons))
     if not kept:
         raise RoifmapError("no target can be written: " + "; ".join(f"{n}: {r}" for n, r in failed.items()))
+    listed = {reference.name, *(obj.name for obj in targets)}
     for obj in [reference, *kept]:
-        if obj.data.users > 1:
-            warnings.append(f"{obj.name}: its mesh '{obj.data.name}' is shared with other objects, which change too")
+        warnings += _mesh_warnings(obj, listed)
 
     shapes, tri_polys = [], []
     for obj in [reference, *kept]:
@@ -360,6 +366,28 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
         failed=failed,
         warnings=warnings,
     )
+
+
+def _mesh_warnings(obj, listed: set[str]) -> list[str]:
+    """What the report says about the mesh of `obj`: shared with objects outside the run (names in `listed` are
+    reported by prepare), and modifiers, which the run ignores (it uses the base mesh, where outputs live)."""
+    warnings = []
+    others = [o.name for o in bpy.data.objects if o.data == obj.data and o.name not in listed]
+    if others:
+        warnings.append(f"{obj.name}: its mesh '{obj.data.name}' is also used by {', '.join(others)}, which change too")
+    modifiers, count, moved = mesh_io.modifier_effect(obj)
+    n = len(obj.data.vertices)
+    if count != n:
+        warnings.append(
+            f"{obj.name}: its modifiers ({', '.join(modifiers)}) make {count} vertices of the mesh's {n}; the run "
+            f"used the {n} vertices of the base mesh, without modifiers, and wrote the outputs there"
+        )
+    elif moved:
+        warnings.append(
+            f"{obj.name}: its modifiers ({', '.join(modifiers)}) move the vertices; the run used the undeformed "
+            "base mesh and wrote the outputs there (the modifiers carry them along)"
+        )
+    return warnings
 
 
 def _mesh_arrays_checked(obj) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

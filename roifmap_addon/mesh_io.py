@@ -4,6 +4,10 @@ Everything works on explicit objects. Reads work in Object and Edit Mode (Edit M
 ``update_from_editmode``, notes §8.1); writes of vertex groups and attributes need Object Mode (callers wrap
 them in :func:`object_mode`). Vertex-group names and attributes live on the mesh, so ownership (what roifmap
 created and may replace or remove) is recorded on the mesh too, as a JSON list in ``mesh["roifmap_owned"]``.
+
+Geometry is always the base mesh (``obj.data``), never the evaluated one: vertex groups and attributes are
+indexed on the base mesh's vertices, and modifiers such as Subdivision change their number.
+:func:`modifier_effect` tells what the modifiers would have changed, so the run can say so.
 """
 
 from __future__ import annotations
@@ -63,6 +67,24 @@ def local_vertices(obj) -> np.ndarray:
     co = np.empty(3 * len(obj.data.vertices), dtype=np.float32)
     obj.data.vertices.foreach_get("co", co)
     return co.reshape(-1, 3).astype(np.float64)
+
+
+def modifier_effect(obj) -> tuple[list[str], int, bool]:
+    """What the viewport modifiers of `obj` make of its base mesh: (names of the modifiers shown in the viewport,
+    vertex count of the evaluated mesh, whether the evaluated vertices lie elsewhere than the base mesh's (only
+    checked when the counts agree)). ([], N, False) when no modifier is shown."""
+    names = [m.name for m in obj.modifiers if m.show_viewport]
+    base = local_vertices(obj)
+    if not names:
+        return [], len(base), False
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+    if len(evaluated.vertices) != len(base):
+        return names, len(evaluated.vertices), False
+    co = np.empty(3 * len(base), dtype=np.float32)
+    evaluated.vertices.foreach_get("co", co)
+    size = float(np.ptp(base, axis=0).max()) if len(base) else 0.0
+    moved = bool(np.abs(co.reshape(-1, 3) - base).max(initial=0.0) > 1e-5 * max(size, 1e-12))
+    return names, len(base), moved
 
 
 def polygon_vertex_ids(me) -> tuple[np.ndarray, np.ndarray]:
@@ -158,6 +180,7 @@ def select_faces(obj, faces: np.ndarray) -> None:
         bm.select_flush_mode()
         bmesh.update_edit_mesh(me, loop_triangles=False, destructive=False)
         return
+    _drop_broken_edge_selection(me)
     loop_vertex, loop_poly = polygon_vertex_ids(me)
     loop_edge = np.empty(len(me.loops), dtype=np.int32)
     me.loops.foreach_get("edge_index", loop_edge)
@@ -170,6 +193,17 @@ def select_faces(obj, faces: np.ndarray) -> None:
     me.edges.foreach_set("select", edges)
     me.polygons.foreach_set("select", faces.astype(bool))
     me.update()
+
+
+def _drop_broken_edge_selection(me) -> None:
+    """Remove the edge selection layer when it has the wrong type, which Blender recreates on the next write.
+
+    In bpy 5.0.1, Mesh.update(calc_edges=True) (so every mesh from Mesh.from_pydata) leaves '.select_edge' as an
+    INT32_2D layer, and writing edge selection through it crashes Blender (its selection is garbage anyway).
+    """
+    layer = me.attributes.get(".select_edge")
+    if layer is not None and layer.data_type != "BOOLEAN":
+        me.attributes.remove(layer)
 
 
 def faces_in_vertex_group(obj, weights: np.ndarray, threshold: float) -> np.ndarray:
@@ -256,7 +290,10 @@ def write_vertex_group(obj, name: str, weights: np.ndarray, mode: str = "REPLACE
     group = obj.vertex_groups.get(name)
     old = read_vertex_group(obj, name) if group is not None and mode != "REPLACE" else None
     if group is None:
+        active = obj.vertex_groups.active_index
         group = obj.vertex_groups.new(name=name)
+        if active >= 0:  # new() makes the group active; the user's active group (weight paint target) stays
+            obj.vertex_groups.active_index = active
     new = combine(old, np.asarray(weights, dtype=np.float64), mode).astype(np.float32)
     group.remove(range(len(new)))
     # one add() call per distinct weight: a binary ROI is a single call
@@ -340,21 +377,35 @@ def remove_owned(obj) -> list[str]:
 
 @contextmanager
 def object_mode():
-    """Leave Edit (or a paint) Mode for the duration, then restore the active object and its mode.
+    """Leave Edit (or a paint) Mode on every mesh object of the view layer for the duration, then put back exactly
+    the meshes that were in it, and the selection and active object.
 
-    Selection is untouched; mode_set works on the view layer's active object, so that is what is restored.
+    mode_set works on the active object and, entering a mode, on every selected object of its type, while a
+    script may leave an object in Edit Mode that is neither active nor selected: so each object is left on its
+    own, and the mode is entered again with exactly those objects selected.
     """
-    context = bpy.context
-    if context.mode == "OBJECT":
+    view_layer = bpy.context.view_layer
+    modes = {obj: obj.mode for obj in view_layer.objects if obj.type == "MESH" and obj.mode != "OBJECT"}
+    if not modes:
         yield
         return
-    view_layer = context.view_layer
+    view_layer.update()  # objects linked since the last update are missing from view_layer.objects until then
     active = view_layer.objects.active
-    mode = active.mode if active is not None else "OBJECT"
-    bpy.ops.object.mode_set(mode="OBJECT")
+    selected = {obj for obj in view_layer.objects if obj.select_get()}
+    for obj in modes:
+        if obj.mode != "OBJECT":  # leaving one object's mode leaves it on every object sharing it
+            view_layer.objects.active = obj
+            bpy.ops.object.mode_set(mode="OBJECT")
     try:
         yield
     finally:
-        if active is not None and active.name in view_layer.objects:
-            view_layer.objects.active = active
+        present = {obj: mode for obj, mode in modes.items() if obj.name in view_layer.objects}
+        for mode in dict.fromkeys(present.values()):
+            group = [obj for obj, m in present.items() if m == mode]
+            for obj in view_layer.objects:
+                obj.select_set(obj in group)
+            view_layer.objects.active = active if active in group else group[0]
             bpy.ops.object.mode_set(mode=mode)
+        for obj in view_layer.objects:
+            obj.select_set(obj in selected)
+        view_layer.objects.active = active if active is None or active.name in view_layer.objects else None
