@@ -51,6 +51,20 @@ def _reference(op, context):
     return obj
 
 
+def _store_roi(op, context, store) -> set[str]:
+    """Run ``store(reference) -> face count`` and report its outcome (the ROI operators' common body)."""
+    obj = _reference(op, context)
+    if obj is None:
+        return {"CANCELLED"}
+    try:
+        count = store(obj)
+    except api.RoifmapError as exc:
+        op.report({"ERROR"}, str(exc))
+        return {"CANCELLED"}
+    op.report({"INFO"}, f"ROI of {obj.name}: {count} faces")
+    return {"FINISHED"}
+
+
 class ROIFMAP_OT_set_roi_from_selection(bpy.types.Operator):
     """Store the selected faces of the reference as its ROI (kept through mode changes, undo and saving)"""
 
@@ -59,16 +73,7 @@ class ROIFMAP_OT_set_roi_from_selection(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        obj = _reference(self, context)
-        if obj is None:
-            return {"CANCELLED"}
-        try:
-            count = api.set_roi_from_selection(obj)
-        except api.RoifmapError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"ROI of {obj.name}: {count} faces")
-        return {"FINISHED"}
+        return _store_roi(self, context, api.set_roi_from_selection)
 
 
 class ROIFMAP_OT_set_roi_from_vertex_group(bpy.types.Operator):
@@ -79,16 +84,8 @@ class ROIFMAP_OT_set_roi_from_vertex_group(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        obj = _reference(self, context)
-        if obj is None:
-            return {"CANCELLED"}
-        try:
-            count = api.set_roi_from_vertex_group(obj, _props(context).roi_vertex_group)
-        except api.RoifmapError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"ROI of {obj.name}: {count} faces")
-        return {"FINISHED"}
+        group = _props(context).roi_vertex_group
+        return _store_roi(self, context, lambda obj: api.set_roi_from_vertex_group(obj, group))
 
 
 class ROIFMAP_OT_select_roi(bpy.types.Operator):
@@ -439,11 +436,4 @@ CLASSES = (
 )
 
 
-def register() -> None:
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister() -> None:
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -190,9 +190,11 @@ class ROIFMAP_AP_preferences(bpy.types.AddonPreferences):
 CLASSES = (ROIFMAP_PG_target, ROIFMAP_PG_scene, ROIFMAP_PG_state, ROIFMAP_AP_preferences)
 
 
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
+
+
 def register() -> None:
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
+    _register_classes()
     bpy.types.Scene.roifmap = PointerProperty(type=ROIFMAP_PG_scene)
     bpy.types.WindowManager.roifmap_state = PointerProperty(type=ROIFMAP_PG_state)
 
@@ -200,5 +202,4 @@ def register() -> None:
 def unregister() -> None:
     del bpy.types.WindowManager.roifmap_state
     del bpy.types.Scene.roifmap
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+    _unregister_classes()
