@@ -40,6 +40,9 @@ class RoifmapError(ValueError):
     """Bad input or a failed run; the message names the object and the problem."""
 
 
+OUTPUT_STAGES = ("roi", "groupwise", "pairwise")
+
+
 @dataclass(frozen=True)
 class OutputOptions:
     """Names of what a run writes on every shape, and how.
@@ -53,6 +56,8 @@ class OutputOptions:
     write_mode  : REPLACE, ADD or MAX: how roi_group and roi_weight combine with roifmap's previous values
     overwrite   : also replace same-named data that roifmap did not create
     write_reference : write the same outputs on the reference (identity map), so all shapes compare side by side
+    stage       : whose vertex maps the outputs follow: "roi" (the paper's method, default), "groupwise" or
+                  "pairwise" (on partial scans the pairwise maps can be the more accurate: see the run record)
     """
 
     roi_group: str = "roifmap_roi"
@@ -64,6 +69,7 @@ class OutputOptions:
     write_mode: str = "REPLACE"
     overwrite: bool = False
     write_reference: bool = True
+    stage: str = "roi"
 
     def entries(self) -> list[tuple[str, str]]:
         """(kind, name) of every output: kind 'vgroup' or 'attr'."""
@@ -78,6 +84,8 @@ class OutputOptions:
             raise RoifmapError(f"output names must differ from each other, got {names}")
         if self.write_mode not in results.WRITE_MODES:
             raise RoifmapError(f"write mode must be one of {results.WRITE_MODES}, got {self.write_mode!r}")
+        if self.stage not in OUTPUT_STAGES:
+            raise RoifmapError(f"the outputs' stage must be one of {OUTPUT_STAGES}, got {self.stage!r}")
 
 
 @dataclass
@@ -443,8 +451,8 @@ def _shape_outputs(job: Job, arrays: dict, i: int) -> dict:
             "match": np.arange(len(vertices), dtype=np.int32),
             "confidence": np.ones(len(vertices), dtype=np.float32),
         }
-    m_i0 = arrays[f"map_i0_roi_{i}"]
-    m_0i = arrays[f"map_0i_roi_{i}"]
+    m_i0 = arrays[f"map_i0_{job.outputs.stage}_{i}"]
+    m_0i = arrays[f"map_0i_{job.outputs.stage}_{i}"]
     roi_function = arrays[f"roi_function_{i}"]
     area = results.triangle_area(vertices, job.shapes[i][1])
     return {

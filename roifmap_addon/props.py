@@ -111,6 +111,15 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
         ),
         default="REPLACE",
     )
+    out_stage: EnumProperty(
+        name="Maps from",
+        items=(
+            ("roi", "ROI (groupwise + local)", "The paper's method: most accurate on the ROI of full shapes"),
+            ("groupwise", "Groupwise", "Consistent latent basis of the global harmonics only"),
+            ("pairwise", "Pairwise", "Each scan matched to the reference alone (can be better on partial scans)"),
+        ),
+        default=_OUT.stage,
+    )
     overwrite: BoolProperty(
         name="Overwrite user data",
         default=False,
@@ -158,6 +167,7 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
             confidence=self.out_confidence,
             write_mode=self.write_mode,
             overwrite=self.overwrite,
+            stage=self.out_stage,
         )
 
 

@@ -106,6 +106,7 @@ class ROIFMAP_PT_outputs(_Panel, bpy.types.Panel):
         col = self.layout.column()
         for name in ("out_roi_group", "out_roi_weight", "out_color", "out_roi_color", "out_match", "out_confidence"):
             col.prop(props, name)
+        col.prop(props, "out_stage")
         col.prop(props, "write_mode", expand=True)
         col.prop(props, "overwrite")
 

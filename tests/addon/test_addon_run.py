@@ -153,6 +153,18 @@ def test_write_modes_on_the_tools_own_group(bpy, api, scene, collection):
     np.testing.assert_array_equal(group_weights(targets[0], "roifmap_roi") > 0, second > 0)
 
 
+def test_outputs_follow_the_chosen_stage(bpy, api, scene):
+    reference, targets = scene
+    for stage in ("pairwise", "roi"):
+        api.refine_and_transfer(reference, targets, settings=SMALL, outputs=api.OutputOptions(stage=stage))
+        run = api.last_result()
+        for i, obj in enumerate(targets, start=1):
+            np.testing.assert_array_equal(point_attribute(obj, "roifmap_match"), run.vertex_map(i, 0, stage))
+        assert json.loads(targets[0]["roifmap_run"])["outputs"]["stage"] == stage
+    with pytest.raises(api.RoifmapError, match="stage must be one of"):
+        api.refine_and_transfer(reference, targets, settings=SMALL, outputs=api.OutputOptions(stage="initial"))
+
+
 @pytest.mark.parametrize(
     "case, message",
     [
