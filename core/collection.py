@@ -148,12 +148,14 @@ class CollectionResult:
         return image
 
     def roi_mask(self, i: int) -> np.ndarray:
-        clean = self._cleans[self._check_shape(i)]
-        return self._roi_masks[i][clean.from_user] & clean.represented
+        p = self._check_shape(i)
+        clean = self._cleans[p]
+        return self._roi_masks[p][clean.from_user] & clean.represented
 
     def roi_function(self, i: int) -> np.ndarray:
-        clean = self._cleans[self._check_shape(i)]
-        return np.where(clean.represented, self._roi_functions[i][clean.from_user], 0.0)
+        p = self._check_shape(i)
+        clean = self._cleans[p]
+        return np.where(clean.represented, self._roi_functions[p][clean.from_user], 0.0)
 
     def covered(self, i: int) -> np.ndarray | None:
         covered, reference = self._covered[self._check_shape(i)], self._cleans[0]

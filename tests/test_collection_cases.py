@@ -76,6 +76,11 @@ def test_an_instance_that_fails_is_reported_and_the_rest_is_refined(pair):
         res.vertex_map(1, 0)
     assert error_to_reference(res, 2, a, truth_ba) < 0.03
     assert all(1 not in e for e in res.edges)
+    # the refined shapes keep their own indices: shape 2's ROI is shape 2's
+    assert res.roi_mask(2).shape == res.roi_function(2).shape == (len(b.vertices),)
+    np.testing.assert_array_equal(res.roi_mask(2), res.roi_mask(0)[res.vertex_map(2, 0, "pairwise")])
+    with pytest.raises(ValueError, match="broken scan was not refined"):
+        res.roi_mask(1)
 
 
 def test_a_broken_reference_is_refused(pair):
