@@ -441,7 +441,9 @@ def _check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> d
         if p2p.min() < 0 or p2p.max() >= n_j:
             raise ValueError(f"initial_maps[{key}]: vertex ids must lie in [0, {n_j}) ({members[j].name})")
         out[(i, j)] = p2p_from_user(p2p.astype(np.int64), cleans[i], cleans[j])
-    missing = [members[i].name for i in sorted(set(members) - _reachable(list(out), n, 0))]
+    # connected when maps are taken in either direction
+    joined = _reaching(list(out) + [(j, i) for i, j in out], 0)
+    missing = [members[i].name for i in sorted(set(members) - joined)]
     if missing:
         raise ValueError(f"initial_maps: the network does not connect {', '.join(missing)} to the reference")
     return out
@@ -511,20 +513,6 @@ def _reaching(edges, target: int) -> set[int]:
             if a not in seen:
                 seen.add(a)
                 todo.append(a)
-    return seen
-
-
-def _reachable(edges, n: int, start: int) -> set[int]:
-    """Shapes joined to ``start`` when edges are taken in either direction (the network's connectivity)."""
-    adjacent = {i: set() for i in range(n)}
-    for i, j in edges:
-        adjacent[i].add(j)
-        adjacent[j].add(i)
-    seen, todo = {start}, [start]
-    while todo:
-        for j in adjacent[todo.pop()] - seen:
-            seen.add(j)
-            todo.append(j)
     return seen
 
 
