@@ -12,7 +12,10 @@ Three shared collections (read in place, see `../shared/data/README.md`), shape 
 Rows: our stages (initial, pairwise, groupwise, roi) and pyFM's consistent ZoomOut (`pyFM.FMN`, pyfmaps) on the
 same initial maps and network edges, with the settings of pyFM's camel example notebook; on the camel also
 pyFM's pairwise ZoomOut, and our groupwise and roi stages at the default CCLB sizes (the main rows there use
-pyFM's final sizes K = 80, M = 72). Targets are printed as PASS/FAIL, not asserted; the exit status is 0.
+pyFM's final sizes K = 80, M = 72). Our times include the vertex maps each row scores (they are computed
+on request); on the camel the groupwise row is timed by its own run with `last_stage="groupwise"` (no ROI
+transfer, no localized harmonics: what pyFM's consistent ZoomOut computes too), checked to give the same maps
+as the full run. Targets are printed as PASS/FAIL, not asserted; the exit status is 0.
 
     .venv/bin/python bench/collection.py [--data ../shared/data] [--only camel|cactus|cats] [--shapes N]
                                          [--quick] [--geodesic graph|heat] [--json out/collection.json]
@@ -134,12 +137,15 @@ def load_cats(data_dir, n_shapes):
     return Collection("cats", names, shapes, rule, center, Settings(), truth_rows=rows)
 
 
-def run_ours(col, roi_faces, settings):
-    """refine_collection on the collection, cold spectra cache; returns (result, wall seconds)."""
+def run_ours(col, roi_faces, settings, last_stage="roi"):
+    """refine_collection up to last_stage and that stage's vertex maps on every edge (the result keeps them),
+    cold spectra cache; returns (result, wall seconds of both)."""
     clear_cache()
     t = time.perf_counter()
     result = refine_collection(col.shapes, roi_faces, initial_maps=col.initial_maps, settings=settings,
-                               names=col.names)
+                               names=col.names, last_stage=last_stage)
+    for e in result.edges:
+        result.vertex_map(*e, stage=last_stage)
     return result, time.perf_counter() - t
 
 
@@ -267,14 +273,25 @@ def run_collection(col, method, every, with_pyfm_pairwise):
     result, ours_wall = run_ours(col, roi_faces, col.settings)
     timings = {k: float(v) for k, v in result.diagnostics["timings"].items()}
     print(f"ours ({sizes(col.settings)}): {ours_wall:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in timings.items())
-          + ")", flush=True)
+          + ", the rest: the roi stage's vertex maps)", flush=True)
+    groupwise_timings = None
+    if col.truth_rows is None:
+        # the time target compares like with like: our groupwise stage alone (no ROI transfer, no localized
+        # harmonics), spectra and its vertex maps included, against pyFM's consistent ZoomOut
+        alone, groupwise_wall = run_ours(col, roi_faces, col.settings, last_stage="groupwise")
+        same = all(np.array_equal(alone.vertex_map(*e, stage="groupwise"), result.vertex_map(*e, stage="groupwise"))
+                   for e in result.edges)
+        groupwise_timings = {"wall": groupwise_wall, **alone.diagnostics["timings"], "same_maps_as_full_call": same}
+        print(f"ours, groupwise alone: {groupwise_wall:.1f} s (" + ", ".join(
+            f"{k} {v:.1f}" for k, v in alone.diagnostics["timings"].items()) + f"; same maps as the full call: {same})",
+            flush=True)
     edge_maps = {e: result.vertex_map(*e, stage="initial") for e in result.edges}
     meshes, pyfm_spectra = pyfm_meshes(col.shapes, PYFM_K_FINAL)
     pyfm_maps, pyfm_network = run_pyfm_network(meshes, edge_maps)
     print(f"pyFM consistent ZoomOut: spectra {pyfm_spectra:.1f} s, network {pyfm_network:.1f} s", flush=True)
     seconds = {
         "pairwise": timings["spectra"] + timings["pairwise"],
-        "groupwise": ours_wall,
+        "groupwise": ours_wall if groupwise_timings is None else groupwise_timings["wall"],
         "roi": ours_wall,
         "pyfm_czo": pyfm_spectra + pyfm_network,
     }
@@ -315,6 +332,7 @@ def run_collection(col, method, every, with_pyfm_pairwise):
         "mean": mean_scores(per_item),
         "seconds": seconds,
         "timings_ours": {"wall": ours_wall, **timings},
+        "timings_groupwise_alone": groupwise_timings,
         "timings_extra": extra_timings,
         "timings_pyfm": {"spectra": pyfm_spectra, "network": pyfm_network,
                          **({"pairwise": seconds["pyfm_zoomout"] - pyfm_spectra} if with_pyfm_pairwise else {})},
@@ -350,7 +368,7 @@ def targets(col, record):
             "roi_all_within_groupwise_slack": bool(mean["roi"]["area_all"] <= bound),
             "roi_all_bound": bound,
         }
-    t = record["timings_ours"]
+    t, full = record["timings_groupwise_alone"], record["timings_ours"]
     p = record["timings_pyfm"]
     ratio = t["wall"] / (p["spectra"] + p["network"])
     ratio_no_spectra = (t["wall"] - t["spectra"]) / p["network"]
@@ -360,6 +378,7 @@ def targets(col, record):
         "time_pass": bool(ratio <= TIME_RATIO_TARGET),
         "time_ratio_without_spectra": ratio_no_spectra,
         "time_pass_without_spectra": bool(ratio_no_spectra <= TIME_RATIO_TARGET),
+        "time_ratio_all_stages": full["wall"] / (p["spectra"] + p["network"]),
     }
 
 
@@ -400,12 +419,16 @@ def print_record(key, record):
         print(f"{'':<30}{'all':>9}{'ROI':>9}")
         for row in per_item:
             print(f"{labels[row]:<30}{mean[row]['area_all']:>9.4f}{mean[row]['area_roi']:>9.4f}")
-    print(f"\n{key}: wall seconds (ours: refine_collection, spectra included; pairwise row = spectra + pairwise "
-          "stage; groupwise and roi come from the same call. pyFM: its spectra + its refinement)")
+    print(f"\n{key}: wall seconds (ours: refine_collection and the row's vertex maps, spectra included; pairwise "
+          "row = spectra + pairwise stage; groupwise = the same call with last_stage='groupwise' where it ran "
+          "alone (camel), else the full call. pyFM: its spectra + its refinement)")
     for row, sec in record["seconds"].items():
         print(f"  {labels[row]:<28}{sec:>8.1f}")
     t = record["timings_ours"]
     print("  ours by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
+    if record["timings_groupwise_alone"]:
+        print("  ours, groupwise alone, by stage: " + ", ".join(
+            f"{k} {v:.1f}" for k, v in record["timings_groupwise_alone"].items() if k != "same_maps_as_full_call"))
     if record["timings_extra"]:
         print("  ours, extra rows, by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in record["timings_extra"].items()))
     print("  pyFM by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in record["timings_pyfm"].items()))
@@ -423,10 +446,12 @@ def print_record(key, record):
     if cycles:
         print(f"target {key}: groupwise cycle error {mean['groupwise']['all']:.3f} <= pyFM consistent ZoomOut "
               f"{mean['pyfm_czo']['all']:.3f} : {verdict[tg['groupwise_cycle_below_pyfm']]}")
-        print(f"target {key}: time ours (refine_collection, spectra incl.) / pyFM (spectra + consistent ZoomOut) = "
-              f"{tg['time_ratio']:.3f} <= {TIME_RATIO_TARGET:.3f} : {verdict[tg['time_pass']]}")
+        print(f"target {key}: time ours (groupwise alone: refine_collection + its vertex maps, spectra incl.) / pyFM "
+              f"(spectra + consistent ZoomOut) = {tg['time_ratio']:.3f} <= {TIME_RATIO_TARGET:.3f} : "
+              f"{verdict[tg['time_pass']]}")
         print(f"target {key}: time without spectra on both sides = {tg['time_ratio_without_spectra']:.3f} <= "
               f"{TIME_RATIO_TARGET:.3f} : {verdict[tg['time_pass_without_spectra']]}")
+        print(f"  (for reference: all stages, roi maps included, / pyFM = {tg['time_ratio_all_stages']:.3f})")
     else:
         r, g, p = (mean[s] for s in ("roi", "groupwise", "pairwise"))
         print(f"target {key}: roi ROI error {r['area_roi']:.4f} < groupwise {g['area_roi']:.4f} : "

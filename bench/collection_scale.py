@@ -1,4 +1,5 @@
-"""Bench: a whole collection end to end (core.refine_collection, spectra included): wall time, peak memory
+"""Bench: a whole collection end to end (core.refine_collection, spectra and the roi vertex maps the add-on
+writes included): wall time, peak memory
 and how steadily progress is reported.
 
 A generated collection (`core.synthetic.make_collection`: a reference and deformed, remeshed, moved
@@ -44,8 +45,11 @@ def _worker(collection_path, partial, result_path):
         print(json.dumps({"t": time.perf_counter() - start, "fraction": fraction, "message": message}), flush=True)
 
     result = refine_collection(shapes, roi, partial=partial, progress=progress)
+    # vertex maps are computed on request: the time includes those the add-on writes (the roi stage, both
+    # directions between the reference and every instance)
+    maps = {f"roi_{i}_{j}": result.vertex_map(i, j, "roi") for k in range(1, n) for i, j in ((k, 0), (0, k))}
     seconds = time.perf_counter() - start
-    np.savez(result_path, **{f"roi_{i}_0": result.vertex_map(i, 0, "roi") for i in range(1, n)})
+    np.savez(result_path, **maps)
     print(json.dumps({"seconds": seconds, "timings": result.diagnostics["timings"],
                       "warnings": result.diagnostics["warnings"]}))
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from .cclb import consistent_latent_basis, latent_embedding, latent_p2p
 from .lmh import LocalHarmonics, auto_localized_harmonics, lmh_weights, localized_harmonics
-from .maps import fm_from_p2p, invert_p2p
+from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import CleanMesh, MeshError, MeshReport, face_areas, p2p_from_user, p2p_to_user
 from .pairwise import PreparedShape, match_pair, match_prepared, prepare_full_shape, prepare_shape, zoomout_samples
 from .partial import bidirectional_partial_zoomout, covered_vertices
@@ -27,6 +27,9 @@ from .spectra import Spectrum
 from .zoomout import zoomout
 
 STAGES = ("initial", "pairwise", "groupwise", "roi")
+LAST_STAGES = ("pairwise", "groupwise", "roi")  # where refine_collection may stop
+# the localized functional maps pull back through the vertices holding this share of their harmonics' mass
+LOCAL_SUPPORT_SHARE = 0.999
 # what a failing pair raises (bad geometry for the chain, a degenerate part, a solver breakdown): the pair is
 # dropped and reported, the rest of the collection goes on
 MATCH_ERRORS = (ValueError, np.linalg.LinAlgError, RuntimeError)
@@ -66,6 +69,69 @@ class _Shape:
         return s.evals[:k] / self.ratio, s.evecs[:, :k] / np.sqrt(self.ratio), s.mass * self.ratio
 
 
+class _EdgeMaps:
+    """The pairwise stage's vertex maps by directed edge (i, j), between the clean meshes.
+
+    An edge that ZoomOut refined on vertex samples is kept as its final functional map C_ji and its vertex
+    map on the samples: the dense vertex map costs a nearest-neighbour search over all vertices of both
+    shapes (most of a subsampled ZoomOut's time), so it is recovered only where it is used (the ROI
+    transfer's paths, the pairwise stage's answers), and the CCLB pulls bases back through the map on the
+    samples (least squares, as the ZoomOut iterations themselves do).
+    """
+
+    def __init__(self):
+        self._dense: dict[tuple[int, int], np.ndarray] = {}
+        self._pending: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._sampled: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def __setitem__(self, key, p2p_ij: np.ndarray) -> None:
+        self._dense[key] = p2p_ij
+
+    def add_sampled(self, key, fm_ji, evecs_j, evecs_i, samples_i, p2p_samples) -> None:
+        """Edge i -> j as fm_ji (k, k) with the bases it maps (evecs_j (n_j, >=k), evecs_i (n_i, >=k)) and its
+        vertex map on samples_i (s,): p2p_samples (s,) vertex ids on j."""
+        self._pending[key] = (fm_ji, evecs_j, evecs_i)
+        self._sampled[key] = (samples_i, p2p_samples)
+
+    def __contains__(self, key) -> bool:
+        return key in self._dense or key in self._pending
+
+    def __iter__(self):
+        return iter(sorted(set(self._dense) | set(self._pending)))
+
+    def __len__(self) -> int:
+        return len(set(self._dense) | set(self._pending))
+
+    def __getitem__(self, key) -> np.ndarray:
+        """(n_i,) the dense vertex map i -> j (recovered now if it was kept as a functional map)."""
+        if key in self._pending:
+            fm_ji, evecs_j, evecs_i = self._pending.pop(key)
+            self._dense[key] = p2p_from_fm(fm_ji, evecs_j, evecs_i)
+        return self._dense[key]
+
+    def at(self, key, rows: np.ndarray) -> np.ndarray:
+        """(r,) the vertex map i -> j at the vertices ``rows`` of i, without recovering it elsewhere."""
+        if key in self._pending:
+            fm_ji, evecs_j, evecs_i = self._pending[key]
+            return p2p_from_fm(fm_ji, evecs_j, evecs_i[rows])
+        return self[key][rows]
+
+    def pullback(self, key, evecs_j: np.ndarray, evecs_i: np.ndarray, mass_i: np.ndarray) -> np.ndarray:
+        """C_ji (k_i, k_j) = Phi_i^T A_i Phi_j[p2p_ij], or its least-squares form on the edge's samples
+        (where they outnumber the coefficients to fit)."""
+        samples_i, p2p_samples = self._sampled.get(key, ((), None))
+        if len(samples_i) > evecs_i.shape[1]:
+            return fm_from_p2p(p2p_samples, evecs_j, evecs_i[samples_i], None)
+        return fm_from_p2p(self[key], evecs_j, evecs_i, mass_i)
+
+    def renumbered(self, position: dict) -> _EdgeMaps:
+        """The edges between refined shapes, keyed by their positions."""
+        out = _EdgeMaps()
+        for name in ("_dense", "_pending", "_sampled"):
+            getattr(out, name).update(_renumbered(getattr(self, name), position))
+        return out
+
+
 @dataclass
 class CollectionResult:
     """Vertex maps of every stage, the ROI on every shape and diagnostics.
@@ -75,7 +141,9 @@ class CollectionResult:
     (CCLB on the global harmonics only, Huang et al. 2019) and "roi" (global and localized: the paper's
     method). "initial" and "pairwise" answer the network's edges and every pair with the reference on one
     side (composed along the network's shortest path where no edge joins them); "groupwise" and "roi"
-    answer every pair.
+    answer every pair. Each vertex map is computed when first asked for (one nearest-neighbour search
+    over both shapes) and kept. A result of refine_collection(..., last_stage=s) answers the stages up
+    to s.
     roi_mask(i) (N_i,) bool: the ROI on shape i that its localized harmonics were built on.
     roi_function(i) (N_i,) float in [0, 1]: the functional (low-pass) transfer of the reference's ROI.
     covered(i) (N_0,) bool or None: in a partial collection, the reference vertices with a counterpart on
@@ -92,13 +160,14 @@ class CollectionResult:
     failed: dict[int, str]
     diagnostics: dict
     _order: list[int]
-    _maps: dict[str, dict[tuple[int, int], np.ndarray]]
+    _maps: dict[str, dict[tuple[int, int], np.ndarray] | _EdgeMaps]
     _roi_masks: list[np.ndarray]
     _roi_functions: list[np.ndarray]
     _covered: list[np.ndarray | None]
     _embeddings: dict[str, list[np.ndarray]]
     _cleans: list[CleanMesh]
     _paths: dict[tuple[int, int], list[int]] = field(default_factory=dict)
+    _last_stage: str = "roi"
 
     @property
     def n_shapes(self) -> int:
@@ -117,6 +186,9 @@ class CollectionResult:
         i, j = self._check_shape(i), self._check_shape(j)
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+        if STAGES.index(stage) > STAGES.index(self._last_stage):
+            raise ValueError(f"stage {stage!r} was not computed: refine_collection ran with "
+                             f"last_stage={self._last_stage!r}")
         if i == j:
             return np.arange(len(self._cleans[i].from_user), dtype=np.int64)
         return p2p_to_user(self._clean_map(i, j, stage), self._cleans[i], self._cleans[j])
@@ -140,20 +212,24 @@ class CollectionResult:
             name_i, name_j = self.names[self._order[i]], self.names[self._order[j]]
             raise ValueError(f"stage {stage!r}: the network has no vertex maps leading from {name_i} to {name_j}; "
                              "use 'groupwise' or 'roi'")
-        path = self._paths[(i, j)]
-        image = np.arange(len(self._roi_masks[i]), dtype=np.int64)
-        for a, b in zip(path[:-1], path[1:], strict=True):
-            image = maps[(a, b)][image]
+        image = _compose(maps, self._paths[(i, j)], len(self._cleans[i].vertices))
         maps[(i, j)] = image
         return image
 
-    def roi_mask(self, i: int) -> np.ndarray:
+    def _check_roi(self, i) -> int:
         p = self._check_shape(i)
+        if p >= len(self._roi_masks):
+            raise ValueError(f"the ROI was not carried to {self.names[i]}: refine_collection ran with "
+                             f"last_stage={self._last_stage!r} (the ROI transfer belongs to the 'roi' stage)")
+        return p
+
+    def roi_mask(self, i: int) -> np.ndarray:
+        p = self._check_roi(i)
         clean = self._cleans[p]
         return self._roi_masks[p][clean.from_user] & clean.represented
 
     def roi_function(self, i: int) -> np.ndarray:
-        p = self._check_shape(i)
+        p = self._check_roi(i)
         clean = self._cleans[p]
         return np.where(clean.represented, self._roi_functions[p][clean.from_user], 0.0)
 
@@ -171,6 +247,7 @@ def refine_collection(
     settings: Settings | None = None,
     progress=None,
     names=None,
+    last_stage: str = "roi",
 ) -> CollectionResult:
     """Refine dense correspondences across a collection, most accurately on the reference's ROI.
 
@@ -181,9 +258,13 @@ def refine_collection(
       and its keys define the network (a connected graph containing the reference).
     progress : optional callable(fraction in [0, 1], message); raising Cancelled inside it stops the run.
     names : optional list of shape names for messages (default "shape 0 (reference)", "shape 1", ...).
+    last_stage : "roi" (everything), "groupwise" (stop after the global CCLB: no ROI transfer, no localized
+      harmonics) or "pairwise" (stop after the pairwise maps).
     Returns a CollectionResult.
     """
     settings = settings or Settings()
+    if last_stage not in LAST_STAGES:
+        raise ValueError(f"last_stage must be one of {LAST_STAGES}, got {last_stage!r}")
     report = _Progress(progress)
     if not isinstance(shapes, (list, tuple)) or len(shapes) < 2:
         raise ValueError("refine_collection needs a list of at least two (vertices, faces) shapes: a reference "
@@ -233,68 +314,54 @@ def refine_collection(
     members = [members[i] for i in order]
     cleans = [cleans[i] for i in order]
     names_in = [names[i] for i in order]
-    initial, refined = _renumbered(initial, position), _renumbered(refined, position)
+    initial, refined = _renumbered(initial, position), refined.renumbered(position)
     covered = {position[i]: c for i, c in covered.items() if i in position}
     edges = sorted(refined)
     paths = _reference_paths(edges, len(order))
     n = len(order)
 
-    t = time.perf_counter()
-    report(0.75, "ROI transfer")
-    to_ref = {i: _compose(refined, paths[(i, 0)], members[i].n) for i in range(1, n)}
-    roi_functions = [roi_0.astype(np.float64)] + [
-        _functional_transfer(roi_0, members[0], members[i], to_ref[i], settings.cclb_k) for i in range(1, n)
-    ]
-    roi_masks = [roi_0]
-    for i in range(1, n):
-        pointwise = roi_0[to_ref[i]]
-        mask = pointwise if settings.roi_transfer == "pointwise" else roi_functions[i] >= 0.5
-        if not mask.any() and roi_functions[i].max() >= 0.5:
-            warnings.append(f"{names_in[i]}: the pointwise ROI transfer is empty; used the functional transfer")
-            mask = roi_functions[i] >= 0.5
-        roi_masks.append(mask)
-    timings["roi_transfer"] = time.perf_counter() - t
+    roi_masks, roi_functions, local, shape_diag = [roi_0], [roi_0.astype(np.float64)], [], []
+    if last_stage == "roi":
+        t = time.perf_counter()
+        report(0.75, "ROI transfer")
+        roi_masks, roi_functions = _transfer_roi(roi_0, members, refined, paths, settings, warnings, names_in)
+        timings["roi_transfer"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    local: list[LocalHarmonics | None] = []
-    shape_diag = []
-    for i, member in enumerate(members):
-        report(0.78 + 0.1 * i / n, f"localized harmonics on {names_in[i]}")
-        harmonics, info = _local_harmonics(member, roi_masks[i], settings)
-        warnings.extend(info.pop("warnings"))
-        local.append(harmonics)
-        info["roi_area"] = float(face_areas(member.vertices, member.faces)[_faces_inside(member.faces, roi_masks[i])]
-                                 .sum())
-        info["roi_vertices"] = int(roi_masks[i].sum())
-        if covered.get(i) is not None:
-            fraction = float((covered[i] & roi_0).sum() / roi_0.sum())
-            info["roi_covered_fraction"] = fraction
-            if fraction < 0.5:
-                warnings.append(f"{names_in[i]}: this scan covers only {100 * fraction:.0f} % of the ROI")
-        shape_diag.append(info)
-    timings["lmh"] = time.perf_counter() - t
+        t = time.perf_counter()
+        for i, member in enumerate(members):
+            report(0.78 + 0.1 * i / n, f"localized harmonics on {names_in[i]}")
+            k_global = _band_size(member, members[0], settings.cclb_k)
+            harmonics, info = _local_harmonics(member, roi_masks[i], settings, k_global)
+            warnings.extend(info.pop("warnings"))
+            local.append(harmonics)
+            info["roi_area"] = float(face_areas(member.vertices, member.faces)[_faces_inside(member.faces,
+                                                                                              roi_masks[i])].sum())
+            info["roi_vertices"] = int(roi_masks[i].sum())
+            if covered.get(i) is not None:
+                fraction = float((covered[i] & roi_0).sum() / roi_0.sum())
+                info["roi_covered_fraction"] = fraction
+                if fraction < 0.5:
+                    warnings.append(f"{names_in[i]}: this scan covers only {100 * fraction:.0f} % of the ROI")
+            shape_diag.append(info)
+        timings["lmh"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    report(0.9, "consistent latent bases")
-    k = settings.cclb_k
-    bases = [m.basis(k) for m in members]
-    network = _network_maps(refined, members, partial)
-    fms_global = _functional_maps(network, [b[1] for b in bases], [b[2] for b in bases])
-    global_cclb = consistent_latent_basis(fms_global, [b[0] for b in bases], settings.cclb_m,
-                                          weights=settings.cycle_weights)
-    emb_global = [latent_embedding(b[1], y) for b, y in zip(bases, global_cclb.Y, strict=True)]
-    with_roi = [i for i in range(n) if local[i] is not None]
-    local_edges = {e: p for e, p in network.items() if e[0] in with_roi and e[1] in with_roi}
-    emb_roi, local_cclb = _local_embeddings(members, local, with_roi, local_edges, emb_global, settings, warnings)
-    timings["cclb"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    maps = {"initial": dict(initial), "pairwise": dict(refined), "groupwise": {}, "roi": {}}
-    for count, (i, j) in enumerate(edges):
-        report(0.93 + 0.07 * count / len(edges), f"latent vertex maps {names_in[i]} -> {names_in[j]}")
-        maps["groupwise"][(i, j)] = latent_p2p(emb_global[i], emb_global[j])
-        maps["roi"][(i, j)] = latent_p2p(emb_roi[i], emb_roi[j])
-    timings["recovery"] = time.perf_counter() - t
+    embeddings, global_cclb, local_cclb = {}, None, None
+    if last_stage != "pairwise":
+        t = time.perf_counter()
+        report(0.9, "consistent latent bases")
+        k = settings.cclb_k
+        bases = [m.basis(k) for m in members]
+        network = _network_edges(refined, members, partial)
+        fms_global = {(j, i): refined.pullback((i, j), bases[j][1], bases[i][1], bases[i][2]) for i, j in network}
+        global_cclb = consistent_latent_basis(fms_global, [b[0] for b in bases], settings.cclb_m,
+                                              weights=settings.cycle_weights)
+        embeddings["groupwise"] = [latent_embedding(b[1], y) for b, y in zip(bases, global_cclb.Y, strict=True)]
+        if last_stage == "roi":
+            with_roi = [i for i in range(n) if local[i] is not None]
+            local_edges = [(i, j) for i, j in network if i in with_roi and j in with_roi]
+            embeddings["roi"], local_cclb = _local_embeddings(members, local, with_roi, local_edges, refined,
+                                                              embeddings["groupwise"], settings, warnings)
+        timings["cclb"] = time.perf_counter() - t
     report(1.0, "done")
 
     diagnostics = {
@@ -302,9 +369,10 @@ def refine_collection(
         "warnings": warnings,
         "failed": {names[i]: reason for i, reason in failed.items()},
         "shapes": shape_diag,
-        "global_cclb": _cclb_diagnostics(global_cclb),
+        "global_cclb": None if global_cclb is None else _cclb_diagnostics(global_cclb),
         "local_cclb": None if local_cclb is None else _cclb_diagnostics(local_cclb),
         "settings": settings.as_dict(),
+        "last_stage": last_stage,
     }
     return CollectionResult(
         names=names,
@@ -312,14 +380,31 @@ def refine_collection(
         failed=failed,
         diagnostics=diagnostics,
         _order=order,
-        _maps=maps,
+        _maps={"initial": dict(initial), "pairwise": refined, "groupwise": {}, "roi": {}},
         _roi_masks=roi_masks,
         _roi_functions=roi_functions,
         _covered=[None] + [covered.get(i) for i in range(1, n)],
-        _embeddings={"groupwise": emb_global, "roi": emb_roi},
+        _embeddings=embeddings,
         _cleans=cleans,
         _paths=paths,
+        _last_stage=last_stage,
     )
+
+
+def _transfer_roi(roi_0, members, refined, paths, settings, warnings, names):
+    """([(N_i,) bool ROI masks], [(N_i,) float functional transfers]) of the reference's ROI on every shape
+    (dossier §11): pointwise through the maps composed along the network's paths to the reference, or
+    the functional transfer thresholded at 1/2 (Settings.roi_transfer; also where the pointwise one is empty)."""
+    masks, functions = [roi_0], [roi_0.astype(np.float64)]
+    for i in range(1, len(members)):
+        to_ref = _compose(refined, paths[(i, 0)], members[i].n)
+        functions.append(_functional_transfer(roi_0, members[0], members[i], to_ref, settings.cclb_k))
+        mask = roi_0[to_ref] if settings.roi_transfer == "pointwise" else functions[i] >= 0.5
+        if not mask.any() and functions[i].max() >= 0.5:
+            warnings.append(f"{names[i]}: the pointwise ROI transfer is empty; used the functional transfer")
+            mask = functions[i] >= 0.5
+        masks.append(mask)
+    return masks, functions
 
 
 class _Progress:
@@ -381,15 +466,25 @@ def _match_network(members, edges, partial, settings, report, warnings):
     Full shapes are prepared once (descriptors and the fit's operators) and matched pair by pair. In a
     partial collection the reference is the full shape of its pairs; of two instances the paper takes S_i
     as full and S_{i+1} as the part, we take the one of smaller area as the part (FSPM assumes the part is
-    contained in the full shape, and a later scan can cover more).
+    contained in the full shape, and a later scan can cover more); two instances whose coverages of the
+    reference are not nested (Settings.partial_containment) are not matched directly.
     """
     pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})  # the reference's pairs first
-    initial, refined, covered = {}, {}, {}
+    initial, refined, covered = {}, _EdgeMaps(), {}
     ready: dict[int, PreparedShape] = {}
     fm_to_ref: dict[int, np.ndarray] = {}  # fitted fm_x0 of the reference's pairs
     for count, (i, j) in enumerate(pairs):
         report(0.15 + 0.6 * count / len(pairs), f"pairwise maps {members[j].name} <-> {members[i].name}")
         a, b = _part_and_full(members, i, j) if partial else (j, i)
+        if partial and a in covered and b in covered:
+            mass_0 = members[0].spectrum.mass
+            inside = float(mass_0[covered[a] & covered[b]].sum() / mass_0[covered[a]].sum())
+            if inside < settings.partial_containment:
+                warnings.append(f"{members[a].name} <-> {members[b].name} not matched directly: only "
+                                f"{100 * inside:.0f} % of {members[a].name} lies on {members[b].name} (partial "
+                                "matching needs the part inside the other shape); they are joined through the "
+                                "reference")
+                continue
         try:
             if partial:
                 # the clean meshes: cleaning them again is the identity, so the maps stay on clean vertices
@@ -452,7 +547,7 @@ def _check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> d
 def _refine_given(initial, members, partial, settings, report, warnings):
     """Pairwise refinement of the user's maps: ZoomOut per edge (full shapes) or Bidirectional Partial
     ZoomOut per pair (partial: the smaller shape is the part; a missing direction is the inversion)."""
-    refined, covered = {}, {}
+    refined, covered = _EdgeMaps(), {}
     if not partial:
         k0, k_final = settings.zoomout_k_init, settings.zoomout_k_final
         samples = {i: zoomout_samples(m.vertices, settings) for i, m in members.items()}
@@ -461,8 +556,14 @@ def _refine_given(initial, members, partial, settings, report, warnings):
             spec_i, spec_j = members[i].spectrum, members[j].spectrum
             fm_ji = fm_from_p2p(initial[(i, j)], spec_j.evecs[:, :k0], spec_i.evecs[:, :k0], spec_i.mass)
             # zoomout runs dense unless both shapes are subsampled
-            refined[(i, j)] = zoomout(fm_ji, spec_j.evecs, spec_i.evecs, spec_i.mass, k_final=k_final,
-                                      step=settings.zoomout_step, samples_1=samples[j], samples_2=samples[i])[1]
+            fm_ji, p2p_ij = zoomout(fm_ji, spec_j.evecs, spec_i.evecs, spec_i.mass, k_final=k_final,
+                                    step=settings.zoomout_step, samples_1=samples[j], samples_2=samples[i],
+                                    dense=False)
+            if samples[i] is None or samples[j] is None:
+                refined[(i, j)] = p2p_ij
+            else:
+                refined.add_sampled((i, j), fm_ji, spec_j.evecs[:, :k_final], spec_i.evecs[:, :k_final], samples[i],
+                                    p2p_ij)
         return refined, covered
     pairs = sorted({(min(i, j), max(i, j)) for i, j in initial})
     for count, (a, b) in enumerate(pairs):
@@ -559,13 +660,25 @@ def _functional_transfer(roi_0, reference: _Shape, member: _Shape, p2p_i0: np.nd
     return np.clip(phi_i @ (fm_0i @ (phi_0.T @ (mass_0 * roi_0))), 0.0, 1.0)
 
 
-def _local_harmonics(member: _Shape, roi: np.ndarray, settings: Settings) -> tuple[LocalHarmonics | None, dict]:
-    """Localized harmonics on one shape's ROI in the settings' parameter form, and what to report."""
+def _band_size(member: _Shape, reference: _Shape, k: int) -> int:
+    """How many of a shape's global harmonics share the band of the reference's first k: all k on a full
+    shape; on a part, those whose eigenvalue (in the reference's units) is at most the reference's k-th,
+    since a part's eigenvalues grow like 1 / its area (Weyl) and its first k reach higher frequencies."""
+    if member.ratio == 1.0:
+        return k
+    lam = member.spectrum.evals[:k] / member.ratio
+    return int(np.clip(np.searchsorted(lam, reference.spectrum.evals[k - 1], side="right"), 1, k))
+
+
+def _local_harmonics(member: _Shape, roi: np.ndarray, settings: Settings, k: int) -> tuple[LocalHarmonics | None,
+                                                                                            dict]:
+    """Localized harmonics on one shape's ROI, complementing its first k global harmonics (_band_size: on a
+    part fewer than settings.cclb_k, so that its localized functions span the reference's band), in the
+    settings' parameter form, and what to report."""
     if not roi.any():
         return None, {"warnings": [f"{member.name}: the ROI falls outside this shape (no ROI vertex): its "
                                    "localized block is left empty"], "lmh": None}
     spec = member.spectrum
-    k = settings.cclb_k
     u = roi.astype(np.float64)
     if settings.lmh_mode == "auto":
         harmonics = auto_localized_harmonics(spec.stiffness, spec.mass, spec.evecs[:, :k], spec.evals[:k], u,
@@ -581,6 +694,7 @@ def _local_harmonics(member: _Shape, roi: np.ndarray, settings: Settings) -> tup
         "warnings": list(getattr(harmonics, "warnings", [])),
         "lmh": {
             "k": int(harmonics.evecs.shape[1]),
+            "k_global": int(k),
             # unit-area weights and the paper's absolute form (user units, 1/area)
             "mu": float(harmonics.mu),
             "eta": float(harmonics.eta),
@@ -593,21 +707,22 @@ def _local_harmonics(member: _Shape, roi: np.ndarray, settings: Settings) -> tup
     return harmonics, info
 
 
-def _network_maps(refined, members, partial: bool) -> dict[tuple[int, int], np.ndarray]:
-    """The vertex maps the CCLB networks are built from. In a partial collection only part -> full maps:
-    a map from the full shape into a part is arbitrary where the part has no counterpart, and the
+def _network_edges(refined, members, partial: bool) -> list[tuple[int, int]]:
+    """The vertex-map edges the CCLB networks are built from. In a partial collection only part -> full
+    maps: a map from the full shape into a part is arbitrary where the part has no counterpart, and the
     functional map it pulls back (part -> full) would tie the latent functions there to noise."""
-    if not partial:
-        return refined
-    return {(i, j): p2p for (i, j), p2p in refined.items() if _part_and_full(members, i, j)[0] == i}
+    return [(i, j) for i, j in refined if not partial or _part_and_full(members, i, j)[0] == i]
 
 
-def _functional_maps(vertex_maps, evecs, masses) -> dict[tuple[int, int], np.ndarray]:
-    """{(j, i): C_ji} from the vertex maps {(i, j): p2p_ij}: C_ji = Phi_i^T A_i Phi_j[p2p_ij] (dossier §0.1)."""
-    return {(j, i): fm_from_p2p(p2p_ij, evecs[j], evecs[i], masses[i]) for (i, j), p2p_ij in vertex_maps.items()}
+def _support(psi: np.ndarray, mass: np.ndarray, share: float = LOCAL_SUPPORT_SHARE) -> np.ndarray:
+    """Sorted vertex ids holding ``share`` of the total mass sum_k A psi_k^2 of localized harmonics (N, K')."""
+    weight = mass * np.einsum("nk,nk->n", psi, psi)
+    order = np.argsort(weight)[::-1]
+    count = int(np.searchsorted(np.cumsum(weight[order]), share * weight.sum())) + 1
+    return np.sort(order[: min(count, len(order))])
 
 
-def _local_embeddings(members, local, with_roi, local_edges, emb_global, settings, warnings):
+def _local_embeddings(members, local, with_roi, local_edges, refined, emb_global, settings, warnings):
     """([Phi_i Y_i, beta Psi_i Z_i] per shape, the local CCLB): shapes without ROI get a zero local block
     (all of them lies outside the ROI); with fewer than two ROI shapes the local block is dropped."""
     if len(with_roi) < 2 or not local_edges:
@@ -622,9 +737,12 @@ def _local_embeddings(members, local, with_roi, local_edges, emb_global, setting
     k_local = min(p.shape[1] for p in psi.values())
     m_local = min(settings.lmh_m, k_local)
     masses = {i: members[i].spectrum.mass * members[i].ratio for i in with_roi}
+    # C_ji = Psi_i^T A_i Psi_j[p2p_ij] needs the map only where Psi_i lives (the ROI and a thin margin)
+    rows = {i: _support(psi[i][:, :k_local], masses[i]) for i in with_roi}
     fms = {
-        (index[j], index[i]): fm_from_p2p(p2p, psi[j][:, :k_local], psi[i][:, :k_local], masses[i])
-        for (i, j), p2p in local_edges.items()
+        (index[j], index[i]): fm_from_p2p(refined.at((i, j), rows[i]), psi[j][:, :k_local],
+                                          psi[i][rows[i], :k_local], masses[i][rows[i]])
+        for i, j in local_edges
     }
     cclb = consistent_latent_basis(fms, [nus[i][:k_local] for i in with_roi], m_local,
                                    weights=settings.cycle_weights)

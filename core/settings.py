@@ -46,6 +46,10 @@ class Settings:
       partial_iters: its iterations n_ZM (paper: 5).
       partial_k_init: its starting partial size (None: min(20, r / 2)).
       partial_part_eigs: eigenpairs computed on the part (must exceed the estimated rank).
+      partial_containment: in a partial collection two instances are matched directly only when at least
+        this share (by area) of the smaller one's coverage of the reference lies in the other's: partial
+        matching assumes the part lies inside the full shape, and a pair of scans cut differently breaks
+        that. Other instance pairs are joined through the reference (1 keeps only nested pairs).
     Groupwise step (core.refine_collection, paper Alg. 2; dossier §11-§15)
       roi_transfer: "pointwise" (u_i = u_0 o T_i0, default) or "functional" (low-pass through C_0i): how the
         reference ROI is carried to each shape before the localized harmonics are built on it.
@@ -95,6 +99,7 @@ class Settings:
     partial_iters: int = 5
     partial_k_init: int | None = None
     partial_part_eigs: int = 100
+    partial_containment: float = 0.9
     roi_transfer: str = "pointwise"
     cclb_k: int = 40
     cclb_m: int = 30
@@ -157,6 +162,8 @@ class Settings:
                 f"Settings: latent sizes cannot exceed their bases (cclb_m {self.cclb_m} <= cclb_k {self.cclb_k}, "
                 f"lmh_m {self.lmh_m} <= lmh_k {self.lmh_k})"
             )
+        if not 0 < self.partial_containment <= 1:
+            raise ValueError(f"Settings.partial_containment must lie in (0, 1], got {self.partial_containment}")
         if not 0 < self.lmh_mass_target < 1:
             raise ValueError(f"Settings.lmh_mass_target must lie in (0, 1), got {self.lmh_mass_target}")
         for name in ("w_descr", "w_lap", "w_dcomm", "w_orient", "lmh_mu", "lmh_eta", "latent_beta"):

@@ -28,18 +28,21 @@ def zoomout(
     step: int = 1,
     samples_1: np.ndarray | None = None,
     samples_2: np.ndarray | None = None,
+    dense: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine a square functional map 1 -> 2 from size k to k_final.
 
     fm_12 : (k, k); evecs_1 : (n1, >=k_final); evecs_2 : (n2, >=k_final); mass_2 : (n2,).
     samples_1, samples_2 : optional vertex subsets (s1,), (s2,) on which the iterations run.
-    Returns (fm_12 (k_final, k_final), p2p_21 (n2,) values on shape 1), the dense map of the final fm_12.
+    Returns (fm_12 (k_final, k_final), p2p_21 (n2,) values on shape 1), the dense map of the final fm_12;
+    see zoomout_schedule for ``dense=False``.
     """
     k2, k1 = fm_12.shape
     if k1 != k2:
         raise ValueError(f"zoomout expects a square functional map, got {fm_12.shape}")
     sizes = [(k, k) for k in _sizes(k1, k_final, step)[1:]]
-    return zoomout_schedule(fm_12, evecs_1, evecs_2, mass_2, sizes, samples_1=samples_1, samples_2=samples_2)
+    return zoomout_schedule(fm_12, evecs_1, evecs_2, mass_2, sizes, samples_1=samples_1, samples_2=samples_2,
+                            dense=dense)
 
 
 def zoomout_schedule(
@@ -51,11 +54,15 @@ def zoomout_schedule(
     *,
     samples_1: np.ndarray | None = None,
     samples_2: np.ndarray | None = None,
+    dense: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """ZoomOut through a list of (k1, k2) basis sizes; rectangular sizes serve partial shapes.
 
     fm_12 : (k2_0, k1_0); each iteration takes the vertex map of the current fm_12 and pulls back a
-    functional map of the next size. Returns (last fm_12, its dense p2p_21 (n2,)).
+    functional map of the next size. Returns (last fm_12, its dense p2p_21 (n2,)). With ``dense=False``
+    and both sample sets given, the vertex map of the last fm_12 is recovered on the samples only:
+    p2p_21 (s2,) holds, for each vertex samples_2[q], a vertex id of shape 1 (one of samples_1); the
+    dense search over all vertices of both shapes is most of a subsampled ZoomOut's cost.
     """
     k_need_1 = max([fm_12.shape[1]] + [k1 for k1, _ in sizes])
     k_need_2 = max([fm_12.shape[0]] + [k2 for _, k2 in sizes])
@@ -69,6 +76,8 @@ def zoomout_schedule(
     for k1, k2 in sizes:
         p2p_21 = p2p_from_fm(fm_12, e1, e2)
         fm_12 = fm_from_p2p(p2p_21, e1[:, :k1], e2[:, :k2], None if sub else mass_2)
+    if sub and not dense:
+        return fm_12, samples_1[p2p_from_fm(fm_12, e1, e2)]
     return fm_12, p2p_from_fm(fm_12, evecs_1, evecs_2)
 
 

@@ -33,6 +33,7 @@ MESSAGES_FILE = "messages.jsonl"
 RESULT_FILE = "result.npz"
 INPUT_FILE = "input.npz"
 JOB_FILE = "job.json"
+MAPS_FROM = 0.9  # share of the progress bar for refine_collection; the vertex maps take the rest
 
 
 def settings_to_dict(settings) -> dict:
@@ -67,12 +68,17 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
     Returns {"map_i0_<stage>_<i>": (N_i,) ids on the reference, "map_0i_<stage>_<i>": (N_0,) ids on shape i,
     "roi_function_<i>": (N_i,) float, "roi_mask_<i>": (N_i,) bool, "covered_<i>": (N_0,) bool (partial only),
     "diagnostics": 0-d str (JSON)} for every shape i >= 1 and stage in STAGES; roi_* also for i = 0.
+    progress(fraction, message) sees the core's run up to MAPS_FROM and then the vertex maps, which the
+    core computes when they are asked for (a nearest-neighbour search each: minutes on 50k-vertex shapes).
     """
+    report = progress or (lambda fraction, message: None)
     result = core.refine_collection(
-        shapes, roi_triangles, partial=partial, settings=settings, progress=progress, names=names
+        shapes, roi_triangles, partial=partial, settings=settings, names=names,
+        progress=lambda fraction, message: report(MAPS_FROM * fraction, message),
     )
     out = {"roi_function_0": np.asarray(result.roi_function(0)), "roi_mask_0": np.asarray(result.roi_mask(0))}
     for i in range(1, len(shapes)):
+        report(MAPS_FROM + (1 - MAPS_FROM) * (i - 1) / (len(shapes) - 1), f"vertex maps of {result.names[i]}")
         for stage in STAGES:
             out[f"map_i0_{stage}_{i}"] = np.asarray(result.vertex_map(i, 0, stage), dtype=np.int64)
             out[f"map_0i_{stage}_{i}"] = np.asarray(result.vertex_map(0, i, stage), dtype=np.int64)
@@ -82,6 +88,7 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
         if covered is not None:
             out[f"covered_{i}"] = np.asarray(covered, dtype=bool)
     out["diagnostics"] = np.array(json.dumps(result.diagnostics, default=_json_default))
+    report(1.0, "done")
     return out
 
 

@@ -100,7 +100,7 @@ def test_transferred_roi_matches_the_true_roi(collection, result):
 def test_diagnostics_report_lmh_weights_roi_area_and_timings(collection, result):
     res, _ = result
     diag = res.diagnostics
-    assert set(diag["timings"]) >= {"spectra", "pairwise", "lmh", "cclb", "recovery"}
+    assert set(diag["timings"]) >= {"spectra", "pairwise", "roi_transfer", "lmh", "cclb"}
     ref = collection.shapes[0]
     roi = roi_of(ref)
     area = core.mesh.face_areas(ref.vertices, ref.faces)
@@ -213,3 +213,104 @@ def test_partial_collection_reports_coverage_and_maps_every_shape():
         for stage in core.collection.STAGES:
             p2p = res.vertex_map(0, i, stage)
             assert p2p.shape == (n_0,) and p2p.max() < len(coll.shapes[i].vertices)
+
+
+def _noisy_truth(collection, edges, share, seed):
+    """Ground-truth maps on the edges with a share of each map's vertices sent to random vertices."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for i, j in edges:
+        p2p = collection.truth(i, j).copy()
+        wrong = rng.random(len(p2p)) < share
+        p2p[wrong] = rng.integers(0, len(collection.shapes[j].vertices), size=int(wrong.sum()))
+        out[(i, j)] = p2p
+    return out
+
+
+def test_sampled_zoomout_of_given_maps_and_a_groupwise_only_run(collection):
+    """Given noisy maps refined by ZoomOut on vertex samples (their dense maps recovered only when asked):
+    every stage beats the input against the truth, and a run stopped after the groupwise stage gives the
+    same groupwise maps as the full run while refusing what it did not compute."""
+    shapes = [(s.vertices, s.faces) for s in collection.shapes]
+    edges = network_edges(4)
+    given = _noisy_truth(collection, edges, share=0.3, seed=1)
+    settings = Settings(fit_k=30, zoomout_k_init=15, zoomout_k_final=50, cclb_k=30, cclb_m=20, lmh_k=10, lmh_m=6,
+                        zoomout_samples=500)
+    roi = roi_of(collection.shapes[0])
+    full = refine_collection(shapes, roi, initial_maps=given, settings=settings)
+    alone = refine_collection(shapes, roi, initial_maps=given, settings=settings, last_stage="groupwise")
+    ref = collection.shapes[0]
+    for stage in ("pairwise", "groupwise", "roi"):
+        for i in range(1, 4):
+            truth = collection.truth(i, 0)
+            before = mean_geodesic_error(ref.vertices, ref.faces, given[(i, 0)], truth)
+            after = mean_geodesic_error(ref.vertices, ref.faces, full.vertex_map(i, 0, stage), truth)
+            assert after < 0.5 * before, (stage, i, before, after)
+    for i, j in [(1, 0), (0, 2), (1, 3), (3, 2)]:
+        np.testing.assert_array_equal(alone.vertex_map(i, j, "groupwise"), full.vertex_map(i, j, "groupwise"))
+    np.testing.assert_array_equal(alone.vertex_map(1, 0, "pairwise"), full.vertex_map(1, 0, "pairwise"))
+    with pytest.raises(ValueError, match="'roi' was not computed.*last_stage='groupwise'"):
+        alone.vertex_map(1, 0, "roi")
+    with pytest.raises(ValueError, match="ROI was not carried to shape 1"):
+        alone.roi_mask(1)
+    np.testing.assert_array_equal(alone.roi_mask(0), full.roi_mask(0))
+    assert "lmh" not in alone.diagnostics["timings"] and alone.diagnostics["local_cclb"] is None
+    with pytest.raises(ValueError, match="last_stage must be one of"):
+        refine_collection(shapes, roi, initial_maps=given, settings=settings, last_stage="everything")
+
+
+def test_localized_maps_pull_back_through_the_support_of_the_harmonics():
+    """The rows kept for the localized functional maps hold the requested share of the harmonics' mass,
+    and no smaller set of vertices does."""
+    from core.collection import _support
+
+    rng = np.random.default_rng(2)
+    psi = rng.normal(size=(500, 6)) * np.exp(-np.linspace(0, 8, 500))[:, None]
+    mass = rng.uniform(0.5, 1.5, size=500)
+    weight = mass * (psi**2).sum(axis=1)
+    for share in (0.9, 0.999):
+        rows = _support(psi, mass, share)
+        assert weight[rows].sum() >= share * weight.sum()
+        assert np.sort(weight)[::-1][: len(rows) - 1].sum() < share * weight.sum()
+        assert np.all(np.diff(rows) > 0)
+
+
+def test_partial_instances_are_matched_directly_only_when_nested():
+    """Of two scans, the smaller is matched as a part of the other only if it lies inside it: a nested pair
+    becomes an edge, a pair cut on opposite sides is joined through the reference, with a warning."""
+    from core.synthetic import cut_by_plane
+
+    base = make_shape(1200, seed=5)
+    x = base.vertices[:, 0]
+    cuts = [([1.0, 0, 0], np.quantile(x, 0.85)), ([1.0, 0, 0], np.quantile(x, 0.6)),
+            ([-1.0, 0, 0], -np.quantile(x, 0.4))]
+    shapes = [(base.vertices, base.faces)] + [cut_by_plane(base.vertices, base.faces, n, o)[:2] for n, o in cuts]
+    res = refine_collection(shapes, roi_of(base, 0.05, "head"), partial=True, settings=FAST)
+    assert {(1, 2), (2, 1)} <= set(res.edges)  # shape 2 (x <= 60 % quantile) lies inside shape 1
+    assert not {(2, 3), (3, 2)} & set(res.edges)
+    assert any("shape 2 <-> shape 3 not matched directly" in w or "shape 3 <-> shape 2 not matched directly" in w
+               for w in res.diagnostics["warnings"])
+    for stage in ("groupwise", "roi"):
+        p2p = res.vertex_map(3, 2, stage)
+        assert p2p.shape == (len(shapes[3][0]),) and p2p.max() < len(shapes[2][0])
+
+
+def test_a_parts_localized_harmonics_complement_the_references_band():
+    """A part's first K eigenvalues reach higher frequencies than the reference's (they grow like 1 / area):
+    its localized harmonics complement only its global harmonics below the reference's K-th eigenvalue,
+    about area-ratio x K of them (Weyl), and a full shape keeps all K."""
+    from core.collection import _band_size, _Shape
+    from core.spectra import compute_spectrum
+    from core.synthetic import cut_by_plane
+
+    base = make_shape(1500, seed=2)
+    part_v, part_f, _ = cut_by_plane(base.vertices, base.faces, [1.0, 0, 0], np.median(base.vertices[:, 0]))
+    spec_0 = compute_spectrum(base.vertices, base.faces, 40)
+    spec_p = compute_spectrum(part_v, part_f, 40)
+    ratio = spec_p.scale**2 / spec_0.scale**2
+    reference = _Shape("reference", base.vertices, base.faces, None, spec_0, 1.0)
+    part = _Shape("part", part_v, part_f, None, spec_p, ratio)
+    assert _band_size(reference, reference, 40) == 40
+    k_part = _band_size(part, reference, 40)
+    assert abs(k_part - ratio * 40) <= 0.25 * ratio * 40, (k_part, ratio)
+    assert spec_p.evals[k_part - 1] / ratio <= spec_0.evals[39] < spec_p.evals[k_part] / ratio

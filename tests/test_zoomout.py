@@ -317,3 +317,21 @@ def test_bijective_zoomout_ignores_eigenvector_signs(pair, flipped, subsample):
     out_ab, out_ba = chain(*flipped)
     np.testing.assert_array_equal(out_ab, ref_ab)
     np.testing.assert_array_equal(out_ba, ref_ba)
+
+
+def test_sampled_zoomout_without_the_dense_pass_gives_the_same_functional_map(pair):
+    """dense=False stops before the dense search: same final functional map, its vertex map on the samples
+    (values among the other shape's samples), and the dense map recovered from it equals dense=True's."""
+    from core.maps import p2p_from_fm
+    from core.sampling import farthest_point_sampling
+
+    a, b, sa, sb = pair["a"], pair["b"], pair["sa"], pair["sb"]
+    fm_ab = pair["fm_ab"]
+    s_a = farthest_point_sampling(a.vertices, 300, seed=0)
+    s_b = farthest_point_sampling(b.vertices, 300, seed=0)
+    args = dict(k_final=20, step=5, samples_1=s_a, samples_2=s_b)
+    fm_dense, p2p_dense = zoomout(fm_ab, sa.evecs, sb.evecs, sb.mass, **args)
+    fm_sparse, p2p_samples = zoomout(fm_ab, sa.evecs, sb.evecs, sb.mass, dense=False, **args)
+    np.testing.assert_array_equal(fm_dense, fm_sparse)
+    assert p2p_samples.shape == (300,) and np.isin(p2p_samples, s_a).all()
+    np.testing.assert_array_equal(p2p_from_fm(fm_sparse, sa.evecs, sb.evecs), p2p_dense)
