@@ -5,18 +5,20 @@ b = `smpl-base-neutro` (6890 vertices). The map part -> full (`x_ab[q]` = vertex
 q of a) is scored against the `.map` truth by `core.evaluate.mean_geodesic_error`: mean over all part
 vertices of the geodesic distance on b, divided by sqrt(area(b)). Methods:
 
-- ours, `match_pair(a, b, partial=True)` with the default `Settings()` (FSPM initial map, then
-  Bidirectional Partial ZoomOut), and with `Settings(partial_init="descriptor_nn")` (SHOT nearest
-  neighbours + partial ZoomOut); both initial and refined maps. Each run starts with a cold spectrum
-  cache, so its time is end to end.
+- ours, `match_pair(a, b, partial=True)` with the default `Settings()` (SHOT nearest neighbours, then the
+  extrinsic refinement: RANSAC rigid alignment, ICP, spectral deformation, nearest vertices); the paper's
+  chain `Settings(partial_init="fspm", partial_refine="spectral")` (FSPM initial map, then Bidirectional
+  Partial ZoomOut); and `Settings(partial_init="descriptor_nn", partial_refine="spectral")` (SHOT nearest
+  neighbours + partial ZoomOut, then Alg. 1); both initial and refined maps. Each run starts with a cold
+  spectrum cache, so its time is end to end.
 - pyFM's full-shape pipeline (bench.pairwise.run_pyfm: WKS 100 / step 5, K = 35 fit, weights
   1 / 0.1 / 1 / 1, ZoomOut 35 -> 100), the peer baseline; it knows nothing of partiality.
 - spatial: both shapes centred on their area-weighted centroid, then the nearest vertex of b to each
   vertex of a (what Blender's Data Transfer modifier gives, "nearest vertex" after aligning origins).
 
 Targets, on each subject: our refined mean error (default settings) <= 0.15 (aim 0.10) and below the
-mean of our initial map (FSPM's, or the descriptor_nn fallback where FSPM fails its sanity check), of
-pyFM's (refined) map and of the spatial map; and one pair of about 5k / 7k vertices (the cut closest to
+mean of our initial map, of FSPM's initial map (or the descriptor_nn fallback where FSPM fails its sanity
+check), of pyFM's (refined) map and of the spatial map; and one pair of about 5k / 7k vertices (the cut closest to
 5000 vertices against the full shape) end to end in < 20 s. A cut on which our pipeline raises is
 reported with its error and fails its subject's targets. Figures are printed,
 not asserted; the exit status is 0 either way.
@@ -52,9 +54,14 @@ TIME_TARGET = 20.0
 TIMED_PAIR_VERTICES = 5000
 PYFM_ZOOMOUT_STEP = 5
 
-OURS = (("ours_fspm", "ours (FSPM)", {}), ("ours_dnn", "ours (descr. NN)", {"partial_init": "descriptor_nn"}))
+OURS = (
+    ("ours", "ours (default)", {}),
+    ("ours_fspm", "ours (FSPM+Alg.1)", {"partial_init": "fspm", "partial_refine": "spectral"}),
+    ("ours_dnn", "ours (dNN+Alg.1)", {"partial_init": "descriptor_nn", "partial_refine": "spectral"}),
+)
 # (key, label, whether the method has an initial and a refined map)
 METHODS = (
+    ("ours", "ours default", True),
     ("ours_fspm", "ours FSPM", True),
     ("ours_dnn", "ours descr-NN", True),
     ("pyfm", "pyFM", True),
@@ -170,7 +177,7 @@ def summarize(records, subjects):
             if two_maps:
                 means[key]["initial"] = float(np.mean([o["initial"] for o in ok])) if ok else None
         summary[subject] = means
-        ours = means["ours_fspm"]
+        ours = means["ours"]
         fspm_cuts = [
             r["name"]
             for r in recs
@@ -179,7 +186,8 @@ def summarize(records, subjects):
         complete = not ours["failed_cuts"] and ours["cuts"] > 0
         refined = ours["refined"]
         rivals = {
-            "fspm_initial": ours["initial"],
+            "initial": ours["initial"],
+            "fspm_initial": means["ours_fspm"]["initial"],
             "pyfm": means["pyfm"]["refined"],
             "spatial": means["spatial"]["refined"],
         }
@@ -249,7 +257,7 @@ def print_report(records, summary, targets, bbox_factor, timed):
     if not errors:
         print("  none")
     print()
-    print("Diagnostics of ours (default settings / descriptor_nn):")
+    print("Diagnostics of ours (default / FSPM + Alg. 1 / descriptor_nn + Alg. 1):")
     for rec in records:
         for key, label, _ in OURS:
             r = rec[key]
@@ -273,7 +281,7 @@ def print_report(records, summary, targets, bbox_factor, timed):
         f"{'cut':<20}"
         + "".join(f"{label:>18}" for _, label, _ in OURS)
         + f"{'pyFM':>10}"
-        + "   ours FSPM stages "
+        + "   ours default stages "
         + "/".join(stages)
     )
     for rec in records:
@@ -281,8 +289,8 @@ def print_report(records, summary, targets, bbox_factor, timed):
         for key, _, _ in OURS:
             line += _fmt(rec[key].get("seconds"), 18, 1)
         line += _fmt(rec["pyfm"].get("seconds"), 10, 1)
-        if "timings" in rec["ours_fspm"]:
-            line += "   " + " / ".join(f"{rec['ours_fspm']['timings'].get(s, float('nan')):.1f}" for s in stages)
+        if "timings" in rec["ours"]:
+            line += "   " + " / ".join(f"{rec['ours']['timings'].get(s, float('nan')):.1f}" for s in stages)
         print(line)
     for subject, means in summary.items():
         print(
@@ -298,13 +306,16 @@ def print_report(records, summary, targets, bbox_factor, timed):
             f"{verdict[c['error_target']]} (aim {ERROR_AIM}: {'reached' if t['aim_reached'] else 'not reached'})"
         )
         for rival, label in (
-            ("fspm_initial", "our initial map (FSPM or its fallback)"),
+            ("initial", "our initial map"),
+            ("fspm_initial", "FSPM's initial map (or its fallback)"),
             ("pyfm", "pyFM (ZoomOut)"),
             ("spatial", "spatial NN"),
         ):
             print(f"  refined {_fmt(t['refined'], 0)} < {label} {_fmt(rv[rival], 0)} : {verdict[c['below_' + rival]]}")
         n_fspm = len(t["fspm_initialiser_cuts"])
-        print(f"  (FSPM was the initialiser on {n_fspm} of its cuts; the others fell back to descriptor_nn)")
+        print(
+            f"  (in the FSPM chain, FSPM was the initialiser on {n_fspm} cuts; the others fell back to descriptor_nn)"
+        )
         print(f"  subject {subject}: {verdict[t['pass']]}")
     if timed:
         shown = f"{timed['seconds']:.1f} s" if timed.get("seconds") is not None else f"raised ({timed.get('error')})"

@@ -21,7 +21,7 @@ from .lmh import LocalHarmonics, auto_localized_harmonics, lmh_weights, localize
 from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import CleanMesh, MeshError, MeshReport, face_areas, p2p_from_user, p2p_to_user
 from .pairwise import PreparedShape, match_pair, match_prepared, prepare_full_shape, prepare_shape, zoomout_samples
-from .partial import bidirectional_partial_zoomout, covered_vertices
+from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings
 from .settings import Settings
 from .spectra import Spectrum
 from .zoomout import zoomout
@@ -545,8 +545,9 @@ def _check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> d
 
 
 def _refine_given(initial, members, partial, settings, report, warnings):
-    """Pairwise refinement of the user's maps: ZoomOut per edge (full shapes) or Bidirectional Partial
-    ZoomOut per pair (partial: the smaller shape is the part; a missing direction is the inversion)."""
+    """Pairwise refinement of the user's maps: ZoomOut per edge (full shapes); per partial pair (the smaller
+    shape is the part; a missing direction is the inversion) the extrinsic refinement or Bidirectional
+    Partial ZoomOut (Settings.partial_refine)."""
     refined, covered = _EdgeMaps(), {}
     if not partial:
         k0, k_final = settings.zoomout_k_init, settings.zoomout_k_final
@@ -568,7 +569,7 @@ def _refine_given(initial, members, partial, settings, report, warnings):
     pairs = sorted({(min(i, j), max(i, j)) for i, j in initial})
     for count, (a, b) in enumerate(pairs):
         m, f = _part_and_full(members, a, b)
-        report(0.15 + 0.6 * count / len(pairs), f"partial ZoomOut {members[m].name} <-> {members[f].name}")
+        report(0.15 + 0.6 * count / len(pairs), f"partial refinement {members[m].name} <-> {members[f].name}")
         p2p_mf = initial.get((m, f))
         p2p_fm = initial.get((f, m))
         # a missing direction starts from the inversion (paper §3.1), recorded as that edge's initial map
@@ -578,10 +579,16 @@ def _refine_given(initial, members, partial, settings, report, warnings):
         if p2p_fm is None:
             p2p_fm = initial[(f, m)] = invert_p2p(p2p_mf, members[f].n, fill=settings.inversion_fill,
                                                   vertices_i=members[f].vertices, seed=settings.seed)[0]
+        part, full = members[m], members[f]
         try:
-            result = bidirectional_partial_zoomout(p2p_mf, p2p_fm, members[m].spectrum, members[f].spectrum,
-                                                   k_full=settings.partial_k_full, n_iter=settings.partial_iters,
-                                                   k_init=settings.partial_k_init)
+            if settings.partial_refine == "extrinsic":
+                # the user's part -> full matches (given or inverted) seed the rigid alignment
+                result = extrinsic_with_settings([p2p_mf], (part.vertices, part.faces), (full.vertices, full.faces),
+                                                 part.spectrum, full.spectrum, settings)
+            else:
+                result = bidirectional_partial_zoomout(p2p_mf, p2p_fm, part.spectrum, full.spectrum,
+                                                       k_full=settings.partial_k_full, n_iter=settings.partial_iters,
+                                                       k_init=settings.partial_k_init)
         except MATCH_ERRORS as exc:
             warnings.append(f"refining {members[m].name} <-> {members[f].name} failed: {exc}")
             continue

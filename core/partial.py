@@ -3,7 +3,9 @@
 Shape M is a part (a scan with holes or cut-offs), shape N the full shape, both in one length unit.
 Spectra are unit-area per shape (core.spectra), so eigenvalues are compared in N's units after
 rescaling M's by the area ratio (core.fspm.spectrum_in_full_units).
-Seed paper Algorithm 1, with the dossier's reading of its k_N update (§10, §20.1): a partial
+The default refinement of match_partial is extrinsic (core.align: rigid alignment from putative matches,
+smooth deformation, nearest vertices); ``Settings.partial_refine="spectral"`` runs
+seed paper Algorithm 1 instead, with the dossier's reading of its k_N update (§10, §20.1): a partial
 eigenfunction of index a corresponds to a full frequency of about a / slope, hence
 ``k_N = ceil(k_M / slope)`` (the paper prints ``k_M * slope``, which contradicts its own r x 60 output).
 """
@@ -17,12 +19,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .align import deform_part, geodesic_correction, icp_rigid, ransac_rigid
 from .fspm import estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
 from .nn import nearest_neighbors
 from .pairwise import PairMaps, maps_to_user, prepare_shape
+from .sampling import farthest_point_sampling
 from .settings import Settings
-from .shot import shot
+from .shot import shot, vertex_normals
 from .spectra import Spectrum
 from .zoomout import bijective_step, zoomout_schedule
 
@@ -127,6 +131,106 @@ def partial_zoomout(
     return zoomout_schedule(fm_nm, spec_n.evecs, spec_m.evecs, spec_m.mass, [(k_n, k_m) for k_m, k_n in sizes])[1]
 
 
+@dataclass(frozen=True)
+class ExtrinsicRefinement:
+    """Result of :func:`extrinsic_refinement` between part M and full N.
+
+    p2p_mn (N_M,) values on N; p2p_nm (N_N,) values on M (nearest vertex of the deformed part); rotation
+    (3, 3) and translation (3,) of the rigid alignment; inlier_fraction: putative matches it carries within
+    the tolerance; deformed (N_M, 3): the part's vertices moved onto their images (a smooth fit);
+    anchors, rematched: geodesic anchors kept and fraction of part vertices the geodesic step re-matched.
+    """
+
+    p2p_mn: np.ndarray
+    p2p_nm: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    inlier_fraction: float
+    deformed: np.ndarray
+    anchors: int
+    rematched: float
+
+
+def extrinsic_refinement(
+    matches_mn: list[np.ndarray],
+    vertices_m: np.ndarray,
+    faces_m: np.ndarray,
+    vertices_n: np.ndarray,
+    faces_n: np.ndarray,
+    spec_m: Spectrum,
+    *,
+    tol: float,
+    n_samples: int = 1000,
+    deform_sizes: tuple[int, ...] = (4, 8, 12, 16, 20, 30),
+    n_anchors: int = 60,
+    unit: float = 1.0,
+    seed: int = 0,
+) -> ExtrinsicRefinement:
+    """Refine a part -> full map extrinsically (core.align): RANSAC rigid motion from putative matches,
+    trimmed ICP, spectral deformation of the part, nearest vertices, then the geodesic correction
+    (``n_anchors`` candidates, 0 = off; ``unit`` = sqrt(area of the full shape)); the reverse map is the
+    nearest vertex of the part moved onto its images.
+
+    matches_mn: one or more (N_M,) putative part -> full maps (e.g. the initial map and SHOT nearest
+    neighbours); their matches at ``n_samples`` farthest-point samples of the part are pooled for RANSAC.
+    tol: RANSAC inlier distance in the vertices' units. Part and full shape must share one length unit.
+    """
+    samples = farthest_point_sampling(vertices_m, n_samples, seed=seed)
+    X = np.concatenate([vertices_m[samples]] * len(matches_mn))
+    Y = np.concatenate([vertices_n[m[samples]] for m in matches_mn])
+    R, t, inliers = ransac_rigid(X, Y, tol, seed=seed)
+    tree_n = cKDTree(vertices_n)
+    normals_m, normals_n = vertex_normals(vertices_m, faces_m), vertex_normals(vertices_n, faces_n)
+    R, t = icp_rigid(
+        vertices_m[samples], tree_n, vertices_n, R, t, normals_part=normals_m[samples], normals_full=normals_n
+    )
+    deformed = deform_part(
+        vertices_m @ R.T + t,
+        tree_n,
+        vertices_n,
+        spec_m.evecs,
+        spec_m.mass,
+        sizes=deform_sizes,
+        normals=normals_m @ R.T,
+        normals_full=normals_n,
+    )
+    dist, p2p_mn = tree_n.query(deformed, workers=-1)
+    p2p_mn = p2p_mn.astype(np.int64)
+    info = {"anchors": 0, "rematched": 0.0}
+    if n_anchors > 0:
+        confident = (dist <= np.median(dist)) & (np.einsum("ij,ij->i", normals_m @ R.T, normals_n[p2p_mn]) > 0.5)
+        p2p_mn, info = geodesic_correction(
+            p2p_mn, confident, vertices_m, faces_m, vertices_n, faces_n, unit=unit, n_anchors=n_anchors, seed=seed
+        )
+        # the part moved onto its (corrected) images by the smooth field of the last deformation step
+        aligned = vertices_m @ R.T + t
+        phi = spec_m.evecs[:, : min(max(deform_sizes), spec_m.evecs.shape[1])]
+        deformed = aligned + phi @ (phi.T @ (spec_m.mass[:, None] * (vertices_n[p2p_mn] - aligned)))
+    p2p_nm = cKDTree(deformed).query(vertices_n, workers=-1)[1].astype(np.int64)
+    return ExtrinsicRefinement(
+        p2p_mn, p2p_nm, R, t, float(inliers.mean()), deformed, info["anchors"], info["rematched"]
+    )
+
+
+def extrinsic_with_settings(
+    matches_mn: list[np.ndarray], part, full, spec_m: Spectrum, spec_n: Spectrum, settings: Settings
+) -> ExtrinsicRefinement:
+    """extrinsic_refinement of part (V_M, F_M) onto full (V_N, F_N) with the Settings' parameters; its
+    lengths are fractions of sqrt(area of the full shape)."""
+    return extrinsic_refinement(
+        matches_mn,
+        *part,
+        *full,
+        spec_m,
+        tol=settings.partial_align_tol * spec_n.scale,
+        n_samples=settings.partial_align_samples,
+        deform_sizes=settings.partial_deform_sizes,
+        n_anchors=settings.partial_geodesic_anchors,
+        unit=spec_n.scale,
+        seed=settings.seed,
+    )
+
+
 def covered_vertices(
     p2p_mn: np.ndarray, vertices_n: np.ndarray, faces_n: np.ndarray, radius: float = 1.0
 ) -> np.ndarray:
@@ -145,10 +249,13 @@ def covered_vertices(
 def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     """Vertex maps between a part a and a full shape b (core.match_pair with partial=True).
 
-    Chain: spectra; SHOT with one absolute radius (from b's area) on both; FSPM part -> full (or, when
-    FSPM fails its sanity check or ``settings.partial_init == "descriptor_nn"``, SHOT nearest neighbours
-    refined by partial ZoomOut); inversion full -> part; Bidirectional Partial ZoomOut.
-    Returns PairMaps with covered_b and diagnostics (rank, slope, area ratio, initialiser, FSPM verdict).
+    Chain: spectra; SHOT with one absolute radius (from b's area) on both; the initial map part -> full
+    (``settings.partial_init``: SHOT nearest neighbours; FSPM, falling back to descriptor_nn when it fails its
+    sanity check; or descriptor_nn, SHOT nearest neighbours refined by partial ZoomOut); then
+    ``settings.partial_refine``: "extrinsic" (RANSAC rigid alignment from the initial map's and SHOT's
+    matches, ICP, spectral deformation, nearest vertices) or "spectral" (inversion full -> part and
+    Bidirectional Partial ZoomOut). Returns PairMaps with covered_b and diagnostics (rank, slope, area
+    ratio, initialiser, FSPM verdict, alignment inlier fraction).
     """
     timings: dict[str, float] = {}
     t = time.perf_counter()
@@ -162,11 +269,12 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     radius = settings.shot_radius_rel * spec_b.scale
     descr_a = shot(Va, Fa, radius=radius, n_bins=settings.shot_bins, name=names[0])
     descr_b = shot(Vb, Fb, radius=radius, n_bins=settings.shot_bins, name=names[1])
+    descr_nn = nearest_neighbors(descr_b, descr_a)
     timings["descriptors"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    diagnostics: dict = {"initialiser": settings.partial_init}
-    initial_ab = None
+    diagnostics: dict = {"initialiser": settings.partial_init, "refinement": settings.partial_refine}
+    initial_ab = descr_nn if settings.partial_init == "descriptor" else None
     if settings.partial_init == "fspm":
         ev_a, phi_a, m_a = spectrum_in_full_units(spec_a, spec_b)
         unit = 1.0 / spec_b.scale
@@ -190,43 +298,60 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
             warnings.append(f"{names[0]}: FSPM failed its sanity check ({result.reason}); used descriptor_nn")
             diagnostics["initialiser"] = "descriptor_nn"
     if initial_ab is None:
-        initial_ab = partial_zoomout(
-            nearest_neighbors(descr_b, descr_a), spec_a, spec_b, k_full=settings.partial_k_full
-        )
+        initial_ab = partial_zoomout(descr_nn, spec_a, spec_b, k_full=settings.partial_k_full)
     initial_ba, hit = invert_p2p(initial_ab, len(Vb), fill=settings.inversion_fill, vertices_i=Vb, seed=settings.seed)
     timings["initial"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    refined = bidirectional_partial_zoomout(
-        initial_ab,
-        initial_ba,
-        spec_a,
-        spec_b,
-        k_full=settings.partial_k_full,
-        n_iter=settings.partial_iters,
-        k_init=settings.partial_k_init,
-    )
+    rank = part_rank(spec_a, spec_b, settings.partial_k_full)
+    if settings.partial_refine == "extrinsic":
+        matches = [initial_ab] if settings.partial_init == "descriptor" else [initial_ab, descr_nn]
+        ext = extrinsic_with_settings(matches, (Va, Fa), (Vb, Fb), spec_a, spec_b, settings)
+        refined_ab, refined_ba = ext.p2p_mn, ext.p2p_nm
+        k_a = max(min(rank, spec_a.k), 1)
+        fm_ab = fm_from_p2p(refined_ba, spec_a.evecs[:, :k_a], spec_b.evecs[:, : settings.partial_k_full], spec_b.mass)
+        sizes: list[tuple[int, int]] = []
+        diagnostics.update(
+            alignment_inliers=ext.inlier_fraction, geodesic_anchors=ext.anchors, geodesic_rematched=ext.rematched
+        )
+        if ext.inlier_fraction < 0.05:
+            warnings.append(
+                f"{names[0]}: only {ext.inlier_fraction:.0%} of the putative matches agree with one rigid motion; "
+                "the alignment may be wrong"
+            )
+    else:
+        refined = bidirectional_partial_zoomout(
+            initial_ab,
+            initial_ba,
+            spec_a,
+            spec_b,
+            k_full=settings.partial_k_full,
+            n_iter=settings.partial_iters,
+            k_init=settings.partial_k_init,
+        )
+        refined_ab, refined_ba, fm_ab, sizes = refined.p2p_mn, refined.p2p_nm, refined.fm_mn, refined.sizes
     timings["zoomout"] = time.perf_counter() - t
-    covered = covered_vertices(refined.p2p_mn, Vb, Fb)
+    slope, area_ratio = rank / settings.partial_k_full, (spec_a.scale / spec_b.scale) ** 2
+    covered = covered_vertices(refined_ab, Vb, Fb)
     diagnostics.update(
-        rank=refined.rank,
-        slope=refined.slope,
-        area_ratio=refined.area_ratio,
-        sizes=refined.sizes,
+        rank=rank,
+        slope=slope,
+        area_ratio=area_ratio,
+        sizes=sizes,
         initial_coverage=float(hit.mean()),
         covered_fraction=float(covered.mean()),
     )
-    if abs(refined.slope - refined.area_ratio) > 0.5 * refined.area_ratio:
+    if abs(slope - area_ratio) > 0.5 * area_ratio:
         warnings.append(
-            f"{names[0]}: rank slope {refined.slope:.2f} far from the area ratio {refined.area_ratio:.2f} "
+            f"{names[0]}: rank slope {slope:.2f} far from the area ratio {area_ratio:.2f} "
             "(extra components or too few eigenpairs?)"
         )
     maps = PairMaps(
         initial_ab=initial_ab,
         initial_ba=initial_ba,
-        refined_ab=refined.p2p_mn,
-        refined_ba=refined.p2p_nm,
-        fm_ab=refined.fm_mn,
+        refined_ab=refined_ab,
+        refined_ba=refined_ba,
+        fm_ab=fm_ab,
         reports=(clean_a.report, clean_b.report),
         timings=timings,
         warnings=warnings,

@@ -36,8 +36,21 @@ class Settings:
       zoomout_k_init: basis size ZoomOut starts from when it refines given vertex maps
         (refine_collection's initial_maps; dossier §18: 20).
     Partial shapes (match_pair(..., partial=True): a is the part, b the full shape)
-      partial_init: "fspm" (paper) or "descriptor_nn" (SHOT nearest neighbours + partial ZoomOut; also the
-        automatic fallback, with a warning, when FSPM fails its sanity check).
+      partial_init: "descriptor" (SHOT nearest neighbours, default), "fspm" (paper) or "descriptor_nn" (SHOT
+        nearest neighbours + partial ZoomOut; also the automatic fallback, with a warning, when FSPM fails
+        its sanity check). On the PFARM scans raw SHOT neighbours (mean error 0.29 / 0.27) beat FSPM
+        (0.48 / 0.32) and descriptor_nn (0.44 / 0.35), and they cost no spectral solve.
+      partial_refine: "extrinsic" (default; core.align: a rigid motion found by RANSAC from the initial map's
+        and SHOT's matches, trimmed ICP, a smooth deformation of the part spanned by its first eigenfunctions,
+        nearest vertices) or "spectral" (Bidirectional Partial ZoomOut, seed Alg. 1). Real scans are
+        another body in another pose than the template; Alg. 1 then moves even a near-exact start away
+        (PFARM cut-4--13-2: 0.008 -> 0.46), while the extrinsic refinement does not assume isometry.
+        It needs the part and the full shape in one length unit (as the rank estimate does), no common frame.
+      partial_align_tol: RANSAC inlier distance, a fraction of sqrt(area of the full shape).
+      partial_align_samples: farthest-point samples of the part whose matches feed RANSAC and ICP.
+      partial_deform_sizes: part eigenfunction counts of the deformation's coarse-to-fine steps.
+      partial_geodesic_anchors: candidate anchors of the extrinsic refinement's geodesic correction (limbs in
+        another pose than the template's); 0 turns it off.
       shot_radius_rel: SHOT support radius as a fraction of sqrt(area of the full shape), used on both.
       shot_bins: SHOT cosine bins (paper: 16, i.e. 512 dimensions).
       fspm: FSPM parameters (core.fspm.FSPMSettings, paper values).
@@ -90,7 +103,12 @@ class Settings:
     zoomout_step: int = 5
     zoomout_samples: int = 1500
     zoomout_k_init: int = 20
-    partial_init: str = "fspm"
+    partial_init: str = "descriptor"
+    partial_refine: str = "extrinsic"
+    partial_align_tol: float = 0.05
+    partial_align_samples: int = 1000
+    partial_deform_sizes: tuple[int, ...] = (4, 8, 12, 16, 20, 30)
+    partial_geodesic_anchors: int = 60
     shot_radius_rel: float = 0.12
     shot_bins: int = 16
     fspm: FSPMSettings = field(default_factory=FSPMSettings)
@@ -119,7 +137,8 @@ class Settings:
             "descriptor": ("wks", "hks"),
             "refine": ("zoomout", "bijective"),
             "lap_mask": ("resolvent", "standard"),
-            "partial_init": ("fspm", "descriptor_nn"),
+            "partial_init": ("descriptor", "fspm", "descriptor_nn"),
+            "partial_refine": ("extrinsic", "spectral"),
             "inversion_fill": ("random", "nearest"),
             "roi_transfer": ("pointwise", "functional"),
             "lmh_mode": ("auto", "relative", "absolute"),
@@ -139,6 +158,7 @@ class Settings:
             "partial_k_full",
             "partial_iters",
             "partial_part_eigs",
+            "partial_align_samples",
             "cclb_k",
             "cclb_m",
             "lmh_k",
@@ -146,6 +166,12 @@ class Settings:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings.{name} must be >= 1, got {getattr(self, name)}")
+        if self.partial_geodesic_anchors < 0:
+            raise ValueError(f"Settings.partial_geodesic_anchors must be >= 0, got {self.partial_geodesic_anchors}")
+        if not (np.isfinite(self.partial_align_tol) and self.partial_align_tol > 0):
+            raise ValueError(f"Settings.partial_align_tol must be > 0, got {self.partial_align_tol}")
+        if not self.partial_deform_sizes or min(self.partial_deform_sizes) < 1:
+            raise ValueError(f"Settings.partial_deform_sizes must be basis sizes >= 1, got {self.partial_deform_sizes}")
         if self.zoomout_k_final < max(self.fit_k, self.zoomout_k_init):
             raise ValueError(
                 f"Settings.zoomout_k_final ({self.zoomout_k_final}) must be >= fit_k ({self.fit_k}) and "

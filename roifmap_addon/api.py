@@ -40,7 +40,7 @@ class RoifmapError(ValueError):
     """Bad input or a failed run; the message names the object and the problem."""
 
 
-OUTPUT_STAGES = ("roi", "groupwise", "pairwise")
+OUTPUT_STAGES = ("auto", "roi", "groupwise", "pairwise")
 
 
 @dataclass(frozen=True)
@@ -56,8 +56,10 @@ class OutputOptions:
     write_mode  : REPLACE, ADD or MAX: how roi_group and roi_weight combine with roifmap's previous values
     overwrite   : also replace same-named data that roifmap did not create
     write_reference : write the same outputs on the reference (identity map), so all shapes compare side by side
-    stage       : whose vertex maps the outputs follow: "roi" (the paper's method, default), "groupwise" or
-                  "pairwise" (on partial scans the pairwise maps can be the more accurate: see the run record)
+    stage       : whose vertex maps the outputs follow: "auto" (default: "roi" for full shapes, "pairwise" for
+                  partial scans), "roi" (the paper's method), "groupwise" or "pairwise". On partial scans the
+                  extrinsic pairwise maps are at present 2-3 times more accurate on the ROI than the groupwise
+                  stages (README, issue notes), hence the automatic choice.
     """
 
     roi_group: str = "roifmap_roi"
@@ -69,7 +71,13 @@ class OutputOptions:
     write_mode: str = "REPLACE"
     overwrite: bool = False
     write_reference: bool = True
-    stage: str = "roi"
+    stage: str = "auto"
+
+    def resolved_stage(self, partial: bool) -> str:
+        """The stage the outputs follow for a run on full shapes or on partial scans."""
+        if self.stage == "auto":
+            return "pairwise" if partial else "roi"
+        return self.stage
 
     def entries(self) -> list[tuple[str, str]]:
         """(kind, name) of every output: kind 'vgroup' or 'attr'."""
@@ -451,8 +459,9 @@ def _shape_outputs(job: Job, arrays: dict, i: int) -> dict:
             "match": np.arange(len(vertices), dtype=np.int32),
             "confidence": np.ones(len(vertices), dtype=np.float32),
         }
-    m_i0 = arrays[f"map_i0_{job.outputs.stage}_{i}"]
-    m_0i = arrays[f"map_0i_{job.outputs.stage}_{i}"]
+    stage = job.outputs.resolved_stage(job.partial)
+    m_i0 = arrays[f"map_i0_{stage}_{i}"]
+    m_0i = arrays[f"map_0i_{stage}_{i}"]
     roi_function = arrays[f"roi_function_{i}"]
     area = results.triangle_area(vertices, job.shapes[i][1])
     return {
@@ -494,6 +503,7 @@ def _run_record(job: Job, i: int, diagnostics: dict) -> str:
             "roi_faces_triangles": int(len(job.roi_triangles)),
             "settings": worker.settings_to_dict(job.settings),
             "outputs": asdict(job.outputs),
+            "stage_used": job.outputs.resolved_stage(job.partial),
             "core_timings": diagnostics.get("timings", {}),
             "shape_diagnostics": shapes[i] if i < len(shapes) else {},
         },

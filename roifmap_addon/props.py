@@ -59,7 +59,7 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
     partial: BoolProperty(
         name="Partial scans",
         default=False,
-        description="The targets are partial scans of the reference's subject (partial functional maps, Alg. 1)",
+        description="The targets are partial scans of the reference's subject, in the reference's units",
     )
     roi_vertex_group: StringProperty(
         name="Vertex group", description="Vertex group of the reference to make the ROI from", search=_reference_groups
@@ -88,6 +88,14 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
     )
     lmh_mu: FloatProperty(name="μ", min=0.0, default=_DEFAULTS.lmh_mu, description="Locality weight")
     lmh_eta: FloatProperty(name="η", min=0.0, default=_DEFAULTS.lmh_eta, description="Orthogonality weight")
+    partial_refine: EnumProperty(
+        name="Partial refinement",
+        items=(
+            ("extrinsic", "Extrinsic", "SHOT matches, rigid alignment, smooth deformation, geodesic checks"),
+            ("spectral", "Spectral", "FSPM and Bidirectional Partial ZoomOut, the paper's chain (near-isometric)"),
+        ),
+        default=_DEFAULTS.partial_refine,
+    )
     partial_iters: IntProperty(
         name="Alg. 1 iterations", min=1, max=50, default=_DEFAULTS.partial_iters, description="Partial ZoomOut steps"
     )
@@ -114,9 +122,10 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
     out_stage: EnumProperty(
         name="Maps from",
         items=(
+            ("auto", "Auto", "ROI stage for full shapes, pairwise maps for partial scans (the more accurate there)"),
             ("roi", "ROI (groupwise + local)", "The paper's method: most accurate on the ROI of full shapes"),
             ("groupwise", "Groupwise", "Consistent latent basis of the global harmonics only"),
-            ("pairwise", "Pairwise", "Each scan matched to the reference alone (can be better on partial scans)"),
+            ("pairwise", "Pairwise", "Each scan matched to the reference alone"),
         ),
         default=_OUT.stage,
     )
@@ -147,11 +156,14 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
                 "lmh_mode",
                 "lmh_mu",
                 "lmh_eta",
+                "partial_refine",
                 "partial_iters",
                 "fit_k",
                 "zoomout_k_final",
             )
         }
+        if self.partial_refine == "spectral":
+            values["partial_init"] = "fspm"  # the paper's chain as a whole
         try:
             return core.Settings(**values)
         except ValueError as exc:

@@ -90,7 +90,10 @@ class ROIFMAP_PT_parameters(_Panel, bpy.types.Panel):
         mu.enabled = props.lmh_mode != "auto"  # "auto" searches mu per shape
         mu.prop(props, "lmh_mu")
         row.prop(props, "lmh_eta")
-        col.prop(props, "partial_iters")
+        if props.partial:
+            col.prop(props, "partial_refine")
+            if props.partial_refine == "spectral":
+                col.prop(props, "partial_iters")
         row = col.row(align=True)
         row.prop(props, "fit_k")
         row.prop(props, "zoomout_k_final")

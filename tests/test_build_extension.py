@@ -1,7 +1,7 @@
 """Packaging end to end: scripts/build_extension.py builds the linux-x64 zips of both flavours, each zip holds
 the extension and only its own Python's and platform's wheels, Blender's tool validates them, and the py311
-zip installs into an isolated Blender user folder and enables in a fresh bpy process that takes scipy and
-robust_laplacian from the bundled wheels, never from the venv.
+zip installs into an isolated Blender user folder and enables in a fresh bpy process that takes scipy,
+robust_laplacian and potpourri3d from the bundled wheels, never from the venv.
 
 Wheels are downloaded once into the build script's cache ($ROIFMAP_WHEEL_CACHE or ~/.cache/roifmap-wheels).
 """
@@ -84,7 +84,7 @@ def _is_linux_x64(platform_tag: str) -> bool:
 
 def test_bundled_pins_exclude_numpy_and_cover_the_core_runtime():
     assert "numpy" not in PINS, "Blender bundles numpy; the extension must not ship it"
-    assert {"scipy", "robust-laplacian"} <= set(PINS)
+    assert {"scipy", "robust-laplacian", "potpourri3d"} <= set(PINS)
 
 
 def test_zips_hold_the_extension_files_and_nothing_from_development(zips):
@@ -168,6 +168,7 @@ operators = sorted(dir(bpy.ops.roifmap))
 
 import importlib
 import numpy as np
+import potpourri3d
 import robust_laplacian
 import scipy
 
@@ -191,6 +192,7 @@ print(json.dumps({
     "errors": errors, "module_file": getattr(module, "__file__", None), "check": enabled_check,
     "operators": operators, "operators_after_disable": sorted(dir(bpy.ops.roifmap)),
     "scipy": [scipy.__version__, scipy.__file__], "robust_laplacian": robust_laplacian.__file__,
+    "potpourri3d": potpourri3d.__file__,
     "evals": spectrum.evals.tolist(), "gram_error": float(np.abs(gram - np.eye(len(gram))).max()),
     "new_modules": new_modules, "extensions": bpy.utils.user_resource("EXTENSIONS"),
 }))
@@ -253,7 +255,8 @@ def test_py311_zip_enables_in_a_fresh_blender_with_the_bundled_wheels(zips, tmp_
     assert run["errors"] == [] and run["check"] == [True, True], run["errors"]
     assert Path(run["module_file"]).is_relative_to(extensions / "user_default" / SOURCE_MANIFEST["id"])
     assert run["scipy"][0] == str(PINS["scipy"])
-    for label, file in (("scipy", run["scipy"][1]), ("robust_laplacian", run["robust_laplacian"])):
+    for label, file in (("scipy", run["scipy"][1]), ("robust_laplacian", run["robust_laplacian"]),
+                        ("potpourri3d", run["potpourri3d"])):
         assert Path(file).is_relative_to(bundle), f"{label} came from {file}, not from the bundled wheel"
     offenders = _venv_modules_blender_lacks(run["new_modules"])
     assert not offenders, f"the extension needs packages that are neither bundled nor in Blender: {offenders}"

@@ -314,3 +314,23 @@ def test_a_parts_localized_harmonics_complement_the_references_band():
     k_part = _band_size(part, reference, 40)
     assert abs(k_part - ratio * 40) <= 0.25 * ratio * 40, (k_part, ratio)
     assert spec_p.evals[k_part - 1] / ratio <= spec_0.evals[39] < spec_p.evals[k_part] / ratio
+
+
+def test_partial_collection_refines_the_users_part_to_reference_maps():
+    """Given noisy scan -> reference maps (the other direction from their inversion), the default extrinsic
+    refinement and the paper's Bidirectional Partial ZoomOut both run, and the extrinsic one lowers the error."""
+    coll = make_collection(3, 1200, seed=4, deform=0.3, partial=True)
+    shapes = [(s.vertices, s.faces) for s in coll.shapes]
+    given = _noisy_truth(coll, [(1, 0), (2, 0)], share=0.3, seed=2)
+    ref = coll.shapes[0]
+    roi = roi_of(ref, 0.1, "head")
+    for refine in ("extrinsic", "spectral"):
+        settings = Settings(fit_k=30, zoomout_k_final=50, cclb_k=30, cclb_m=20, lmh_k=10, lmh_m=6,
+                            partial_k_full=40, partial_part_eigs=60, partial_refine=refine)
+        res = refine_collection(shapes, roi, partial=True, initial_maps=given, settings=settings)
+        for i in (1, 2):
+            before = mean_geodesic_error(ref.vertices, ref.faces, given[(i, 0)], coll.truth(i, 0))
+            after = mean_geodesic_error(ref.vertices, ref.faces, res.vertex_map(i, 0, "pairwise"), coll.truth(i, 0))
+            assert res.vertex_map(0, i, "pairwise").shape == (len(ref.vertices),)
+            if refine == "extrinsic":
+                assert after < 0.5 * before, (i, before, after)

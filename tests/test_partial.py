@@ -133,3 +133,49 @@ def test_partial_refuses_landmarks(full, part):
     Vp, Fp, _, _ = part
     with pytest.raises(ValueError, match="landmarks"):
         match_pair((Vp, Fp), (shape.vertices, shape.faces), partial=True, landmarks=np.array([[0, 0]]))
+
+
+def test_extrinsic_refinement_ignores_the_parts_frame(full, part):
+    """The default chain (SHOT neighbours, RANSAC rigid alignment, ICP, deformation, geodesic correction)
+    assumes one length unit but no common frame: a rotated, shifted part gives the same maps."""
+    shape, _ = full
+    Vp, Fp, kept, _ = part
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    Q *= np.sign(np.linalg.det(Q))
+    moved = Vp @ Q.T + rng.normal(size=3)
+    res = match_pair((Vp, Fp), (shape.vertices, shape.faces), partial=True)
+    res_moved = match_pair((moved, Fp), (shape.vertices, shape.faces), partial=True)
+    err = mean_geodesic_error(shape.vertices, shape.faces, res.refined_ab, kept)
+    err_moved = mean_geodesic_error(shape.vertices, shape.faces, res_moved.refined_ab, kept)
+    assert err < 0.05 and err_moved < 0.05
+    assert err <= mean_geodesic_error(shape.vertices, shape.faces, res.initial_ab, kept)
+    assert res.diagnostics["refinement"] == "extrinsic" and res.diagnostics["alignment_inliers"] > 0.05
+
+
+def test_consistent_anchors_drop_a_wrong_match():
+    from core.align import consistent_anchors
+
+    rng = np.random.default_rng(0)
+    pts = rng.random((12, 3))
+    dist = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    wrong = dist.copy()
+    wrong[4, :] = wrong[:, 4] = np.linalg.norm(pts - (pts[4] + 0.8), axis=1)  # anchor 4 matched far away
+    wrong[4, 4] = 0
+    keep = consistent_anchors(dist, wrong, 0.03)
+    assert 4 not in keep and len(keep) == 11
+
+
+def test_ransac_rigid_recovers_a_motion_from_mostly_wrong_matches():
+    from core.align import ransac_rigid
+
+    rng = np.random.default_rng(1)
+    X = rng.random((400, 3))
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    Q *= np.sign(np.linalg.det(Q))
+    Y = X @ Q.T + [1.0, -2.0, 0.5]
+    wrong = rng.random(400) < 0.8
+    Y[wrong] = rng.random((wrong.sum(), 3)) * 3
+    R, t, inliers = ransac_rigid(X, Y, 0.01)
+    assert np.allclose(R, Q, atol=1e-6) and np.allclose(t, [1.0, -2.0, 0.5], atol=1e-6)
+    assert inliers[~wrong].all()

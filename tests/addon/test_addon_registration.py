@@ -119,7 +119,16 @@ def test_every_panel_draws_existing_properties_and_operators(bpy, addon, scene, 
     assert ("label", f"{len(roi_faces)} ROI faces on reference") in log
     drawn = {name for kind, name in log if kind == "prop"}
     assert {"reference", "partial", "cclb_k", "lmh_k", "cclb_m", "lmh_m", "lmh_mu", "lmh_eta"} <= drawn
-    assert {"partial_iters", "roi_transfer", "write_mode", "out_roi_group", "out_confidence"} <= drawn
+    assert {"roi_transfer", "write_mode", "out_roi_group", "out_confidence"} <= drawn
+    assert not {"partial_refine", "partial_iters"} & drawn  # partial options only for partial scans
+    props = bpy.context.scene.roifmap
+    props.partial, props.partial_refine = True, "spectral"
+    try:
+        drawn = {name for kind, name in _draw_all(bpy, addon) if kind == "prop"}
+        assert {"partial_refine", "partial_iters"} <= drawn
+        assert props.settings().partial_init == "fspm"  # "Spectral" is the paper's chain as a whole
+    finally:
+        props.partial, props.partial_refine = False, "extrinsic"
 
 
 def test_the_panel_shows_a_progress_bar_while_running(bpy, addon, scene):

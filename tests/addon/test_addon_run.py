@@ -161,6 +161,10 @@ def test_outputs_follow_the_chosen_stage(bpy, api, scene):
         for i, obj in enumerate(targets, start=1):
             np.testing.assert_array_equal(point_attribute(obj, "roifmap_match"), run.vertex_map(i, 0, stage))
         assert json.loads(targets[0]["roifmap_run"])["outputs"]["stage"] == stage
+    api.refine_and_transfer(reference, targets, settings=SMALL)  # "auto": the roi stage on full shapes
+    assert json.loads(targets[0]["roifmap_run"])["stage_used"] == "roi"
+    roi_map = api.last_result().vertex_map(1, 0, "roi")
+    np.testing.assert_array_equal(point_attribute(targets[0], "roifmap_match"), roi_map)
     with pytest.raises(api.RoifmapError, match="stage must be one of"):
         api.refine_and_transfer(reference, targets, settings=SMALL, outputs=api.OutputOptions(stage="initial"))
 
@@ -275,8 +279,10 @@ def test_partial_scans_get_zero_confidence_where_the_reference_has_no_counterpar
     assert report.ok
     arrays = api.last_result().arrays
     for i, obj in enumerate(objs[1:], start=1):
-        assert json.loads(obj["roifmap_run"])["partial"] is True
+        record = json.loads(obj["roifmap_run"])
+        assert record["partial"] is True and record["stage_used"] == "pairwise"  # "auto" on partial scans
         match = point_attribute(obj, "roifmap_match")
+        np.testing.assert_array_equal(match, api.last_result().vertex_map(i, 0, "pairwise"))
         confidence = point_attribute(obj, "roifmap_confidence")
         covered = arrays[f"covered_{i}"]
         assert covered.shape == (len(ref.vertices),) and not covered.all()  # the scans were cut

@@ -1,0 +1,207 @@
+"""Extrinsic refinement of a part -> full vertex map: rigid alignment found from putative matches, then a
+smooth non-rigid deformation of the part, then nearest vertices.
+
+Partial scans of a body are often a different body in a different pose and frame than the full template:
+the pair is non-isometric as well as partial, and spectral refinement (partial ZoomOut, Bidirectional
+Partial ZoomOut) on such pairs moves even a near-exact map away (on PFARM, cut-4--13-2 0.008 -> 0.46).
+Extrinsic geometry does not depend on isometry. Part and full shape share one length unit (the partial
+contract of core.match_pair), so a rigid motion (rotation, translation, no scale) brings the part over
+the full shape:
+
+1. :func:`ransac_rigid` finds it from putative matches (e.g. SHOT nearest neighbours, or an initial map),
+   of which a small fraction may be right: the rigid motion of three matches, scored by the matches it
+   carries within ``tau``, refitted on those. Nothing about the frame or orientation of the input is assumed.
+2. :func:`icp_rigid` polishes it with a trimmed point-to-point ICP against the full shape's vertices,
+   matches with opposite normals rejected.
+3. :func:`deform_part` lets the aligned part follow the full shape's surface by a displacement field
+   spanned by the part's first eigenfunctions (coarse to fine), fitted to closest points.
+4. :func:`geodesic_correction` fixes what closest points cannot: limbs in another pose (a scan's arm hanging
+   down lies against the template's torso). Confident matches whose pairwise geodesic distances agree on
+   both shapes become anchors; a part vertex whose geodesic distances to the anchors disagree with those
+   of its image is re-matched by nearest neighbours in that geodesic embedding (pose-invariant).
+
+Lengths (``tau``) are in the vertices' units; callers pass fractions of sqrt(area of the full shape).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import potpourri3d as pp3d
+from scipy.spatial import cKDTree
+
+from .sampling import farthest_point_sampling
+
+
+def rigid_fit(X: np.ndarray, Y: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R (3, 3) and translation t (3,) minimising sum w |R x + t - y|^2 (Kabsch), X, Y (n, 3)."""
+    w = np.ones(len(X)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    mx, my = w @ X, w @ Y
+    H = ((Y - my) * w[:, None]).T @ (X - mx)
+    U, _, Vt = np.linalg.svd(H)
+    d = 1.0 if np.linalg.det(U @ Vt) >= 0 else -1.0
+    R = (U * np.array([1.0, 1.0, d])) @ Vt
+    return R, my - R @ mx
+
+
+def ransac_rigid(
+    X: np.ndarray, Y: np.ndarray, tau: float, *, n_hypotheses: int = 4000, seed: int = 0, batch: int = 200
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rigid motion carrying the most putative matches X[i] -> Y[i] (X, Y (n, 3)) within tau.
+
+    Hypotheses are the Kabsch fits of random triplets (triplets spanning less than tau are skipped); the
+    best one is refitted three times on its inliers. Returns (R (3, 3), t (3,), inliers (n,) bool).
+    """
+    if len(X) < 3:
+        raise ValueError(f"ransac_rigid needs at least 3 matches, got {len(X)}")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(X), size=(n_hypotheses, 3))
+    Xs, Ys = X[idx], Y[idx]  # (h, 3, 3): hypothesis, match, coordinate
+    mx, my = Xs.mean(axis=1), Ys.mean(axis=1)
+    Xc, Yc = Xs - mx[:, None], Ys - my[:, None]
+    U, _, Vt = np.linalg.svd(np.einsum("hki,hkj->hij", Yc, Xc))
+    d = np.where(np.linalg.det(U @ Vt) >= 0, 1.0, -1.0)
+    R = np.einsum("hij,hj,hjk->hik", U, np.stack([np.ones_like(d), np.ones_like(d), d], axis=1), Vt)
+    t = my - np.einsum("hij,hj->hi", R, mx)
+    spread = np.einsum("hki,hki->h", Xc, Xc) / 3
+    scores = np.full(n_hypotheses, -1)
+    for h0 in range(0, n_hypotheses, batch):
+        sl = slice(h0, h0 + batch)
+        moved = np.einsum("hij,nj->hni", R[sl], X) + t[sl, None]
+        count = (np.einsum("hni,hni->hn", moved - Y, moved - Y) < tau**2).sum(axis=1)
+        scores[sl] = np.where(spread[sl] > tau**2, count, -1)
+    best = int(np.argmax(scores))
+    R_best, t_best = R[best], t[best]
+    inliers = np.linalg.norm(X @ R_best.T + t_best - Y, axis=1) < tau
+    for _ in range(3):
+        if inliers.sum() < 3:
+            break
+        R_best, t_best = rigid_fit(X[inliers], Y[inliers])
+        inliers = np.linalg.norm(X @ R_best.T + t_best - Y, axis=1) < tau
+    return R_best, t_best, inliers
+
+
+def icp_rigid(
+    X: np.ndarray,
+    tree_full: cKDTree,
+    vertices_full: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    *,
+    normals_part: np.ndarray | None = None,
+    normals_full: np.ndarray | None = None,
+    n_iter: int = 30,
+    trim: float = 2.5,
+    min_cos: float = 0.3,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Trimmed point-to-point ICP of part points X (n, 3) onto the full shape's vertices from (R, t).
+
+    Each iteration keeps the closest-point matches within ``trim`` times their median distance (a part
+    only overlaps the full shape where it has a counterpart) and, with normals, whose rotated part normal
+    and full normal have cosine above ``min_cos``. Returns (R, t).
+    """
+    for _ in range(n_iter):
+        dist, j = tree_full.query(X @ R.T + t, workers=-1)
+        keep = dist <= trim * np.median(dist)
+        if normals_part is not None and normals_full is not None:
+            keep &= np.einsum("ij,ij->i", normals_part @ R.T, normals_full[j]) > min_cos
+        if keep.sum() < 3:
+            break
+        R, t = rigid_fit(X[keep], vertices_full[j[keep]])
+    return R, t
+
+
+def deform_part(
+    X: np.ndarray,
+    tree_full: cKDTree,
+    vertices_full: np.ndarray,
+    evecs: np.ndarray,
+    mass: np.ndarray,
+    *,
+    sizes: tuple[int, ...] = (4, 8, 12, 16, 20, 30),
+    inner: int = 3,
+    normals: np.ndarray | None = None,
+    normals_full: np.ndarray | None = None,
+    trim: float = 2.5,
+    min_cos: float = 0.3,
+) -> np.ndarray:
+    """Aligned part X (n, 3) moved onto the full shape by a displacement ``evecs[:, :k] @ D`` (D (k, 3)).
+
+    For each k of ``sizes`` (coarse to fine), ``inner`` times: closest full vertices of the deformed part,
+    matches trimmed as in :func:`icp_rigid` (normals: those of X, not re-rotated), and D the mass-weighted
+    least-squares fit of the displacements to them. evecs (n, >= max(sizes)), mass (n,) of the part.
+    Returns the deformed part (n, 3).
+    """
+    sizes = tuple(k for k in sizes if k <= evecs.shape[1]) or (evecs.shape[1],)
+    moved = X
+    for k in sizes:
+        phi = evecs[:, :k]
+        for _ in range(inner):
+            dist, j = tree_full.query(moved, workers=-1)
+            w = (dist <= trim * np.median(dist)).astype(float)
+            if normals is not None and normals_full is not None:
+                w *= np.einsum("ij,ij->i", normals, normals_full[j]) > min_cos
+            w *= mass
+            gram = phi.T @ (w[:, None] * phi) + 1e-9 * np.eye(k)
+            D = np.linalg.solve(gram, phi.T @ (w[:, None] * (vertices_full[j] - X)))
+            moved = X + phi @ D
+    return moved
+
+
+def consistent_anchors(dist_m: np.ndarray, dist_n: np.ndarray, tol: float) -> np.ndarray:
+    """Indices of anchors whose geodesic distances to each other agree on both shapes.
+
+    dist_m, dist_n (a, a): pairwise geodesic distances of a candidate anchors on the part and of their images
+    on the full shape. The candidate with the largest median disagreement is dropped while that exceeds tol
+    (at least 4 are kept).
+    """
+    keep = np.arange(len(dist_m))
+    while len(keep) > 4:
+        dev = np.median(np.abs(dist_m[np.ix_(keep, keep)] - dist_n[np.ix_(keep, keep)]), axis=1)
+        worst = int(np.argmax(dev))
+        if dev[worst] <= tol:
+            break
+        keep = np.delete(keep, worst)
+    return keep
+
+
+def geodesic_correction(
+    p2p_mn: np.ndarray,
+    confident: np.ndarray,
+    vertices_m: np.ndarray,
+    faces_m: np.ndarray,
+    vertices_n: np.ndarray,
+    faces_n: np.ndarray,
+    *,
+    unit: float,
+    n_anchors: int = 60,
+    anchor_tol: float = 0.03,
+    mismatch_tol: float = 0.1,
+    seed: int = 0,
+) -> tuple[np.ndarray, dict]:
+    """Re-match the part vertices whose map disagrees with the geodesic distances to trusted anchors.
+
+    p2p_mn (N_M,) part -> full map; confident (N_M,) bool, the vertices allowed as anchor candidates (e.g.
+    small closest-point residual, agreeing normals). ``n_anchors`` candidates are farthest-point sampled
+    among them; heat-method geodesics (potpourri3d) from them on the part and from their images on the full
+    shape, divided by ``unit`` (sqrt of the full shape's area), give each vertex an embedding. Candidates are
+    filtered by :func:`consistent_anchors` (``anchor_tol``); a part vertex whose embedding is farther than
+    ``mismatch_tol`` (RMS over anchors) from its image's gets the full vertex nearest in the embedding.
+    Returns (p2p_mn (N_M,), info: anchors kept, fraction re-matched).
+    """
+    pool = np.flatnonzero(confident)
+    if len(pool) < 4:
+        return p2p_mn, {"anchors": 0, "rematched": 0.0}
+    cand = pool[farthest_point_sampling(vertices_m[pool], min(n_anchors, len(pool)), seed=seed)]
+    solver_m = pp3d.MeshHeatMethodDistanceSolver(vertices_m, faces_m)
+    solver_n = pp3d.MeshHeatMethodDistanceSolver(vertices_n, faces_n)
+    geo_m = np.stack([solver_m.compute_distance(int(v)) for v in cand], axis=1) / unit
+    geo_n = np.stack([solver_n.compute_distance(int(v)) for v in p2p_mn[cand]], axis=1) / unit
+    keep = consistent_anchors(geo_m[cand], geo_n[p2p_mn[cand]], anchor_tol)
+    geo_m, geo_n = geo_m[:, keep], geo_n[:, keep]
+    mismatch = np.linalg.norm(geo_m - geo_n[p2p_mn], axis=1) / np.sqrt(len(keep))
+    bad = np.flatnonzero(mismatch > mismatch_tol)
+    out = p2p_mn.copy()
+    if len(bad):
+        out[bad] = cKDTree(geo_n).query(geo_m[bad], workers=-1)[1]
+    return out, {"anchors": int(len(keep)), "rematched": float(len(bad) / len(p2p_mn))}
