@@ -628,6 +628,7 @@ def fspm(
     descr_full,
     *,
     settings: FSPMSettings | None = None,
+    p2p_nn: np.ndarray | None = None,
 ) -> FSPMResult:
     """FSPM part-to-full (dossier §5): vertex map from a part to a full shape, with a sanity verdict.
 
@@ -637,6 +638,7 @@ def fspm(
     the scale; everything is rescaled internally to the full shape of unit area.
     descr_part (N_part, q), descr_full (N_full, q): the same q point descriptors on both shapes (SHOT in the
     paper), any per-column scale (columns are normalised, see :func:`descriptor_coefficients`).
+    p2p_nn (N_part,): the descriptor-NN map (:func:`descriptor_nn_map`) when the caller already has it.
     Steps: rank r; dense MADMM from Q0 = [I_r; 0] with mu_dense; spectral ICP; then sparse_rounds times:
     delta functions around the best matches, MADMM from the previous Q with mu_sparse, ICP.
     """
@@ -702,7 +704,8 @@ def fspm(
         icps.append(icp)
         Q = res.Q
     t0 = time.perf_counter()
-    p2p_nn = descriptor_nn_map(descr_part, descr_full)
+    if p2p_nn is None:
+        p2p_nn = descriptor_nn_map(descr_part, descr_full)
     Q_nn = stiefel_from_map(p2p_nn, phi_p[:, :r], m_p, phi_f)
     baseline = fspm_cost(Q_nn, lam, A[:r], B, settings.mu_dense)
     ok, reason, report = sanity_check(

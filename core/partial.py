@@ -20,9 +20,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .align import deform_part, geodesic_correction, icp_rigid, ransac_rigid
-from .fspm import estimate_rank, fspm, spectrum_in_full_units
+from .fspm import descriptor_nn_map, estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
-from .nn import nearest_neighbors
 from .pairwise import PairMaps, maps_to_user, prepare_shape
 from .sampling import farthest_point_sampling
 from .settings import Settings
@@ -269,7 +268,7 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     radius = settings.shot_radius_rel * spec_b.scale
     descr_a = shot(Va, Fa, radius=radius, n_bins=settings.shot_bins, name=names[0])
     descr_b = shot(Vb, Fb, radius=radius, n_bins=settings.shot_bins, name=names[1])
-    descr_nn = nearest_neighbors(descr_b, descr_a)
+    descr_nn = descriptor_nn_map(descr_a, descr_b)
     timings["descriptors"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -290,6 +289,7 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
             descr_a,
             descr_b,
             settings=settings.fspm,
+            p2p_nn=descr_nn,
         )
         diagnostics.update(fspm_ok=result.ok, fspm_reason=result.reason, fspm_rank=result.rank)
         if result.ok:
