@@ -2,8 +2,10 @@
 
 Energy on the unknown ``fm_12`` (k2, k1), every term with a factor 1/2:
 descriptor preservation, Laplacian commutativity, descriptor commutativity (multiplicative
-operators) and orientation preservation (Ren et al. 2018), minimised by L-BFGS-B with the first
-column frozen so that the constant maps to the constant.
+operators) and orientation preservation (Ren et al. 2018), with the first column frozen so that the
+constant maps to the constant. The energy is quadratic: its minimiser solves one linear system, by
+preconditioned conjugate gradients on Kronecker-structured products (default), a dense Cholesky solve
+or, as pyFM does, L-BFGS-B (see fit_functional_map).
 """
 
 from __future__ import annotations
@@ -229,70 +231,203 @@ def absolute_weights(ops_1: ShapeOperators, ops_2: ShapeOperators, weights: FitW
     return FitWeights(*out)
 
 
-DIRECT_MAX_UNKNOWNS = 1600  # k1 * k2 (k = 40): beyond it L-BFGS is faster than the dense k^4 Hessian
+DIRECT_MAX_UNKNOWNS = 400  # k1 * k2 (k = 20): "auto" solves exactly up to here, where it is as fast as CG
+CG_TOL = 1e-10  # relative residual |H x - b| / |b| where conjugate gradients stop
+CG_MAX_ITER = 2000  # FAUST pairs need ~60-95; past this, L-BFGS finishes from the CG iterate
+CROSS_RANK_TOL = 1e-13  # singular values of the commutator cross terms kept, relative to the largest
 
 
-def fit_functional_map(
-    ops_1: ShapeOperators,
-    ops_2: ShapeOperators,
-    weights: FitWeights,
-    *,
-    first_coefficient: float = 1.0,
-    lap_mask: str = "resolvent",
-    solver: str = "auto",
-    start: np.ndarray | None = None,
-) -> np.ndarray:
-    """Optimal functional map 1 -> 2, ``fm_12`` (k2, k1), for the energy of dossier §4.
+def _stacked_commutators(ops_1: ShapeOperators, ops_2: ShapeOperators, w: FitWeights) -> tuple[np.ndarray, np.ndarray]:
+    """(X1 (q, k1, k1), X2 (q, k2, k2)): every active commutator term in one stack, its weight folded in.
 
-    ``first_coefficient`` is C[0, 0]: the coefficient of the constant of shape 2 in the image of the
-    constant of shape 1 (1 for unit-area shapes with positive constant eigenvectors). The first column is
-    frozen at (first_coefficient, 0, ..., 0). ``lap_mask`` is the kind of :func:`laplacian_mask`.
-    The energy is quadratic, so ``solver="direct"`` solves its normal equations exactly (Cholesky);
-    ``"lbfgs"`` minimises it iteratively as pyFM does; ``"auto"`` picks direct up to
-    DIRECT_MAX_UNKNOWNS unknowns. ``start`` (k2, k1) is where L-BFGS starts (the energy is a convex quadratic,
-    so a start near the optimum only saves iterations); its first column is replaced by the frozen one.
+    w |C X1 - X2 C|^2 = |C (sqrt(w) X1) - (sqrt(w) X2) C|^2, so all terms act as one; q = 0 when none is active.
     """
     k1, k2 = len(ops_1.evals), len(ops_2.evals)
-    w = absolute_weights(ops_1, ops_2, weights)
-    mask = laplacian_mask(ops_1.evals, ops_2.evals, lap_mask)
-    fixed = np.zeros((k2, k1))
-    fixed[0, 0] = first_coefficient
-    if solver == "auto":
-        solver = "direct" if k1 * k2 <= DIRECT_MAX_UNKNOWNS else "lbfgs"
-    if solver == "lbfgs":
-        A, B = ops_1.descr_coefs, ops_2.descr_coefs
-        # all commutator terms as one: w |C X1 - X2 C|^2 = |C (sqrt(w) X1) - (sqrt(w) X2) C|^2, so each
-        # evaluation is a few large products instead of many small ones
-        terms = _commutator_terms(ops_1, ops_2, w)
-        commutator = (
-            _commutator(
-                np.concatenate([np.sqrt(wt) * o1 for wt, o1, _ in terms]),
-                np.concatenate([np.sqrt(wt) * o2 for wt, _, o2 in terms]),
-            )
-            if terms
-            else None
-        )
+    terms = _commutator_terms(ops_1, ops_2, w)
+    if not terms:
+        return np.zeros((0, k1, k1)), np.zeros((0, k2, k2))
+    x1 = np.concatenate([np.sqrt(wt) * o1 for wt, o1, _ in terms])
+    x2 = np.concatenate([np.sqrt(wt) * o2 for wt, _, o2 in terms])
+    return x1, x2
 
-        def energy(x):
-            fm = x.reshape(k2, k1)
-            res_d = fm @ A - B
-            e = 0.5 * w.descr * np.sum(res_d * res_d) + 0.5 * w.lap * np.sum(fm * fm * mask)
-            g = w.descr * res_d @ A.T + w.lap * fm * mask
-            if commutator is not None:
-                ec, gc = commutator(fm)
-                e, g = e + ec, g + gc
-            g[:, 0] = 0.0
-            return e, g.ravel()
 
-        x0 = fixed.copy()
-        if start is not None:
-            if start.shape != (k2, k1):
-                raise ValueError(f"start must have the functional map's shape {(k2, k1)}, got {start.shape}")
-            x0[:, 1:] = start[:, 1:]
-        x, _, _ = fmin_l_bfgs_b(energy, x0.ravel(), maxiter=15000)
-        return x.reshape(k2, k1)
-    if solver != "direct":
-        raise ValueError(f"solver must be 'auto', 'direct' or 'lbfgs', got {solver!r}")
+def _cross_factors(x1: np.ndarray, x2: np.ndarray, rank_tol: float = CROSS_RANK_TOL) -> tuple[np.ndarray, np.ndarray]:
+    """(U (r, k2, k2), V (r, k1, k1)) with sum_f (X2_f C X1_f^T + X2_f^T C X1_f) = sum_t U_t C V_t^T for all C.
+
+    x1 (q, k1, k1), x2 (q, k2, k2). The map C -> P C Q^T depends only on vec(P) vec(Q)^T (Van Loan's
+    rearrangement), so the 2q products on the left are one k2^2 x k1^2 matrix of rank <= 2q; its truncated SVD
+    (through QR of the two factors, never formed) gives the fewest products. WKS descriptors of nearby
+    energies are nearly collinear and the orientation operators nearly antisymmetric, so on FAUST (q = 40)
+    r = 34-39 instead of 80; dropped singular values below rank_tol change the Hessian by rounding only.
+    """
+    q, k1, _ = x1.shape
+    k2 = x2.shape[1]
+    if q == 0:
+        return np.zeros((0, k2, k2)), np.zeros((0, k1, k1))
+    left = np.concatenate([x2, x2.transpose(0, 2, 1)]).reshape(2 * q, k2 * k2).T
+    right = np.concatenate([x1, x1.transpose(0, 2, 1)]).reshape(2 * q, k1 * k1).T
+    q_left, r_left = np.linalg.qr(left)
+    q_right, r_right = np.linalg.qr(right)
+    u, s, vt = np.linalg.svd(r_left @ r_right.T, full_matrices=False)
+    keep = s > rank_tol * s[0]
+    root = np.sqrt(s[keep])
+    factors_2 = (q_left @ (u[:, keep] * root)).T.reshape(-1, k2, k2)
+    factors_1 = (q_right @ (vt[keep].T * root)).T.reshape(-1, k1, k1)
+    return factors_2, factors_1
+
+
+def _hessian_operator(
+    right: np.ndarray, left: np.ndarray, lap: np.ndarray, factors_2: np.ndarray, factors_1: np.ndarray
+):
+    """Function C (k2, k1) -> H C, the energy's Hessian applied matrix-free, O(r k^3) per product.
+
+    H C = C right + left C + lap * C - sum_t U_t C V_t^T with right (k1, k1) = w_d A A^T + sum X1 X1^T,
+    left (k2, k2) = sum X2^T X2, lap (k2, k1) the weighted mask and (U, V) from _cross_factors. The sum over t
+    is two GEMMs on the stacked factors, not r small products.
+    """
+    r, k2 = len(factors_2), left.shape[0]
+    k1 = right.shape[0]
+    v_wide = np.ascontiguousarray(factors_1.transpose(2, 0, 1).reshape(k1, r * k1))  # [j, (t, l)] = V_t[l, j]
+    u_wide = np.ascontiguousarray(factors_2.transpose(1, 0, 2).reshape(k2, r * k2))  # [i, (t, a)] = U_t[i, a]
+
+    def apply(fm: np.ndarray) -> np.ndarray:
+        stacked = (fm @ v_wide).reshape(k2, r, k1).transpose(1, 0, 2).reshape(r * k2, k1)  # rows (t, a): C V_t^T
+        return fm @ right + left @ fm + lap * fm - u_wide @ stacked
+
+    return apply
+
+
+def _fd_preconditioner(right: np.ndarray, left: np.ndarray, lap: np.ndarray, x1: np.ndarray, x2: np.ndarray):
+    """Function R (k2, k1) -> Z (k2, k1), column 0 zero: an approximate inverse of the Hessian on the free columns.
+
+    Fast diagonalisation: in the basis C = Q2 D Q1^T of eigenvectors of the Hessian's Kronecker-sum part (C right,
+    left C and the trace part of the cross terms; column 0 left out, as it is frozen) keep the exact diagonal
+    of the whole Hessian, which costs O(q k^3) once and four k^3 products per use. On FAUST it brings the
+    condition number from 190 (Jacobi; 150 with per-row blocks) to 60, and CG's iterations from ~150 to ~90.
+    """
+    k1, k2 = right.shape[0], left.shape[0]
+    sym_1, sym_2 = x1 + x1.transpose(0, 2, 1), x2 + x2.transpose(0, 2, 1)
+    # the identity part of X2_f turns sum X2_f (x) X1_f into I (x) (trace/k2) X1_f, a Kronecker-sum term
+    right_sum = right - np.tensordot(np.trace(x2, axis1=1, axis2=2) / k2, sym_1, axes=1)
+    left_sum = left - np.tensordot(np.trace(x1, axis1=1, axis2=2) / k1, sym_2, axes=1)
+    q1 = np.linalg.eigh(right_sum[1:, 1:])[1]
+    q2 = np.linalg.eigh(left_sum)[1]
+    x1_free = x1[:, 1:, 1:]
+    # d[i, j] = <q2_i q1_j^T, H (q2_i q1_j^T)>, term by term; <q, X q> = <q, X^T q> gives the factor 2
+    quad_1 = np.sum(q1 * (x1_free @ q1), axis=1).T  # (k1 - 1, q)
+    quad_2 = np.sum(q2 * (x2 @ q2), axis=1).T  # (k2, q)
+    diag = (
+        np.sum(q2 * (left @ q2), axis=0)[:, None]
+        + np.sum(q1 * (right[1:, 1:] @ q1), axis=0)[None, :]
+        + np.square(q2).T @ lap[:, 1:] @ np.square(q1)
+        - 2.0 * quad_2 @ quad_1.T
+    )
+    top = diag.max(initial=0.0)
+    # H is PSD: a zero diagonal entry in an orthonormal basis means a null direction, which CG must not enter
+    inverse = np.divide(1.0, diag, out=np.zeros_like(diag), where=diag > 1e-14 * top) if top > 0 else diag * 0.0
+
+    def apply(res: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(res)
+        out[:, 1:] = q2 @ (((q2.T @ res[:, 1:]) @ q1) * inverse) @ q1.T
+        return out
+
+    return apply
+
+
+def _pcg(hess, precondition, rhs: np.ndarray, x: np.ndarray, tol: float, max_iter: int) -> tuple[np.ndarray, bool]:
+    """Preconditioned conjugate gradients for hess(x) = rhs on (k2, k1) arrays; returns (x, converged).
+
+    hess and precondition keep column 0 at zero, so x stays in the free columns. A start x farther from the
+    solution than zero (larger residual) is dropped. Converged means the true residual, not only the
+    recurrence's, is below tol |rhs|.
+    """
+    target = tol * np.linalg.norm(rhs)
+    res = rhs - hess(x)
+    if np.linalg.norm(res) > np.linalg.norm(rhs):
+        x, res = np.zeros_like(rhs), rhs.copy()
+    z = precondition(res)
+    direction = z.copy()
+    rz = float(np.vdot(res, z))
+    for _ in range(max_iter):
+        if np.linalg.norm(res) <= target:
+            break
+        h_dir = hess(direction)
+        curvature = float(np.vdot(direction, h_dir))
+        if not curvature > 0:  # the direction vanished: nothing left to reduce in the Krylov space
+            break
+        step = rz / curvature
+        x = x + step * direction
+        res = res - step * h_dir
+        z = precondition(res)
+        rz, rz_old = float(np.vdot(res, z)), rz
+        direction = z + (rz / rz_old) * direction
+    return x, bool(np.linalg.norm(rhs - hess(x)) <= target)
+
+
+def _fit_cg(
+    ops_1: ShapeOperators, ops_2: ShapeOperators, w: FitWeights, mask: np.ndarray, fixed: np.ndarray, start
+) -> tuple[np.ndarray, bool]:
+    """(fm (k2, k1) with column 0 = fixed's, converged): the free columns' optimum by preconditioned CG."""
+    A, B = ops_1.descr_coefs, ops_2.descr_coefs
+    x1, x2 = _stacked_commutators(ops_1, ops_2, w)
+    q, k1, k2 = len(x1), len(ops_1.evals), len(ops_2.evals)
+    x1_rows = x1.transpose(0, 2, 1).reshape(q * k1, k1)  # [(f, l), j] = X1_f[j, l]
+    x2_rows = x2.reshape(q * k2, k2)  # [(f, i), m] = X2_f[i, m]
+    right = w.descr * (A @ A.T) + x1_rows.T @ x1_rows  # w_d A A^T + sum_f X1_f X1_f^T
+    left = x2_rows.T @ x2_rows  # sum_f X2_f^T X2_f
+    lap = w.lap * mask
+    factors_2, factors_1 = _cross_factors(x1, x2)
+    full = _hessian_operator(right, left, lap, factors_2, factors_1)
+
+    def hess(fm):
+        out = full(fm)
+        out[:, 0] = 0.0
+        return out
+
+    # minus the gradient at the frozen part alone: the free columns solve H_ff x = rhs
+    rhs = w.descr * (B @ A.T) - full(fixed)
+    rhs[:, 0] = 0.0
+    x0 = np.zeros((k2, k1)) if start is None else start.copy()
+    x0[:, 0] = 0.0
+    if not np.any(rhs):  # x = 0 is optimal; CG could not reach a zero residual from another start
+        return fixed.copy(), True
+    x, converged = _pcg(hess, _fd_preconditioner(right, left, lap, x1, x2), rhs, x0, CG_TOL, CG_MAX_ITER)
+    return fixed + x, converged
+
+
+def _fit_lbfgs(
+    ops_1: ShapeOperators, ops_2: ShapeOperators, w: FitWeights, mask: np.ndarray, fixed: np.ndarray, start
+) -> np.ndarray:
+    """fm (k2, k1) minimised by L-BFGS-B as pyFM does (default tolerances), column 0 frozen at fixed's."""
+    k2, k1 = fixed.shape
+    A, B = ops_1.descr_coefs, ops_2.descr_coefs
+    # all commutator terms as one, so each evaluation is a few large products instead of many small ones
+    x1, x2 = _stacked_commutators(ops_1, ops_2, w)
+    commutator = _commutator(x1, x2) if len(x1) else None
+
+    def energy(x):
+        fm = x.reshape(k2, k1)
+        res_d = fm @ A - B
+        e = 0.5 * w.descr * np.sum(res_d * res_d) + 0.5 * w.lap * np.sum(fm * fm * mask)
+        g = w.descr * res_d @ A.T + w.lap * fm * mask
+        if commutator is not None:
+            ec, gc = commutator(fm)
+            e, g = e + ec, g + gc
+        g[:, 0] = 0.0
+        return e, g.ravel()
+
+    x0 = fixed.copy()
+    if start is not None:
+        x0[:, 1:] = start[:, 1:]
+    x, _, _ = fmin_l_bfgs_b(energy, x0.ravel(), maxiter=15000)
+    return x.reshape(k2, k1)
+
+
+def _fit_direct(
+    ops_1: ShapeOperators, ops_2: ShapeOperators, w: FitWeights, mask: np.ndarray, fixed: np.ndarray
+) -> np.ndarray:
+    """fm (k2, k1): the free columns' normal equations solved exactly on the dense (k1 k2)^2 Hessian."""
+    k2, k1 = fixed.shape
     A, B = ops_1.descr_coefs, ops_2.descr_coefs
     hess = np.kron(np.eye(k2), w.descr * (A @ A.T))
     hess[np.diag_indices_from(hess)] += w.lap * mask.ravel()
@@ -311,3 +446,58 @@ def fit_functional_map(
     out = fixed.ravel().copy()
     out[free] = x_free
     return out.reshape(k2, k1)
+
+
+SOLVERS = ("auto", "cg", "direct", "lbfgs")
+
+
+def fit_functional_map(
+    ops_1: ShapeOperators,
+    ops_2: ShapeOperators,
+    weights: FitWeights,
+    *,
+    first_coefficient: float = 1.0,
+    lap_mask: str = "resolvent",
+    solver: str = "auto",
+    start: np.ndarray | None = None,
+) -> np.ndarray:
+    """Optimal functional map 1 -> 2, ``fm_12`` (k2, k1), for the energy of dossier §4.
+
+    ``first_coefficient`` is C[0, 0]: the coefficient of the constant of shape 2 in the image of the
+    constant of shape 1 (1 for unit-area shapes with positive constant eigenvectors). The first column is
+    frozen at (first_coefficient, 0, ..., 0). ``lap_mask`` is the kind of :func:`laplacian_mask`.
+    ``start`` (k2, k1) is where CG or L-BFGS starts (its first column is replaced by the frozen one); the
+    energy is a convex quadratic, so a start only changes the number of iterations, not the optimum.
+
+    Solvers: every term is quadratic in C, so the optimum solves one linear system H c = b in the free
+    columns. ``"cg"``: conjugate gradients with H applied matrix-free (O(r k^3) per product, never the
+    (k1 k2)^2 matrix) and a fast-diagonalisation preconditioner, stopped at relative residual CG_TOL; should it
+    not converge in CG_MAX_ITER iterations, L-BFGS finishes from its iterate. ``"direct"``: Cholesky of the
+    dense H, exact but O((k1 k2)^3) time and O((k1 k2)^2) memory (100 MB at k = 60). ``"lbfgs"``: L-BFGS-B at
+    pyFM's default tolerances, the earlier default. ``"auto"``: direct up to DIRECT_MAX_UNKNOWNS (k = 20),
+    where it is exact and as fast, CG above. Measured on 3 FAUST pairs (same process, one BLAS thread,
+    2 shared cores): k = 35: CG 0.05 s, direct 0.2 s; k = 60: CG 0.24-0.32 s, L-BFGS 0.7-1.1 s, direct
+    2.9-4.1 s; k = 100: CG 1.05-1.35 s, L-BFGS 2.9-3.5 s. With two BLAS threads fighting for the cores, L-BFGS's
+    many small products suffer most (k = 60: 7-9 s, CG 0.3-0.6 s). CG takes 60-95 products and lands within
+    1e-9 of the direct solution (energy equal to 1e-14); default L-BFGS stops 1e-4 to 7e-4 away (energy 2e-8
+    to 3e-7 above the optimum) and a tight one (factr 1, pgtol 1e-14) 1e-7 away.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    k1, k2 = len(ops_1.evals), len(ops_2.evals)
+    if start is not None and start.shape != (k2, k1):
+        raise ValueError(f"start must have the functional map's shape {(k2, k1)}, got {start.shape}")
+    w = absolute_weights(ops_1, ops_2, weights)
+    mask = laplacian_mask(ops_1.evals, ops_2.evals, lap_mask)
+    fixed = np.zeros((k2, k1))
+    fixed[0, 0] = first_coefficient
+    if solver == "auto":
+        solver = "direct" if k1 * k2 <= DIRECT_MAX_UNKNOWNS else "cg"
+    if solver == "direct":
+        return _fit_direct(ops_1, ops_2, w, mask, fixed)
+    if solver == "cg":
+        fm, converged = _fit_cg(ops_1, ops_2, w, mask, fixed, start)
+        if converged:
+            return fm
+        start = fm
+    return _fit_lbfgs(ops_1, ops_2, w, mask, fixed, start)

@@ -66,7 +66,19 @@ class Settings:
     Groupwise step (core.refine_collection, paper Alg. 2; dossier §11-§15)
       roi_transfer: "pointwise" (u_i = u_0 o T_i0, default) or "functional" (low-pass through C_0i): how the
         reference ROI is carried to each shape before the localized harmonics are built on it.
-      cclb_k, cclb_m: size K of the global functional maps C^MH and of the latent basis M (paper: M = 30).
+      cclb_k, cclb_m, cclb_k_init, cclb_step, cclb_ratio: the groupwise and roi stages are a multiscale
+        consistent refinement (Consistent ZoomOut; core.groupwise): from the pairwise maps, at basis sizes
+        cclb_k_init, + cclb_step, ..., K = cclb_k it alternates functional maps on the samples, a consistent
+        latent basis of M = cclb_ratio * k vectors and vertex maps from the latent embeddings. cclb_k = 0
+        (default) takes the pairwise stage's resolution, zoomout_k_final: below it the groupwise maps resolve
+        fewer frequencies than the maps they start from (the seed paper's single CCLB at K 40 / M 30 lost to
+        ZoomOut at 100 on every collection measured). cclb_m = 0 (default) is M = int(cclb_ratio * K) at every
+        size; a given cclb_m sets the ratio to cclb_m / K. Cactus, 5 shapes: ROI error 0.0130 (pairwise) ->
+        0.0091 (groupwise) -> 0.0078 (roi); a start at 60 instead of 20 keeps less of it (0.0084 on cats' all
+        vertices vs 0.0271 from 20), a step of 10 loses 5-10 %.
+      roi_samples: farthest-point samples of each shape's ROI (the support of its localized harmonics) added
+        to the samples in the roi stage, which pulls the localized maps back there.
+      roi_iters: the roi stage continues from the groupwise maps over the last roi_iters sizes.
       lmh_k, lmh_m: number K' of localized manifold harmonics per shape and M' of local latent vectors
         (paper: K' = 20, M' = 6-10).
       lmh_mode: "auto" (per shape, the smallest locality weight whose harmonics keep on average at least
@@ -81,7 +93,12 @@ class Settings:
         edges as it can, so an edge shared by two bad triangles is switched off even when it is the good one:
         on a generated partial collection it turned off the one accurate edge pair (ROI error 0.22 vs 0.018
         with adjacency), and the dossier's noisy-network test also favours adjacency (§23).
-      latent_beta: weight of the local (LMH) block against the global block in the pointwise recovery.
+      lmh_complement: the localized harmonics are orthogonal to this many global harmonics (of the reference's
+        band on a part).
+      latent_beta: weight of the local (LMH) block against the global block in the pointwise recovery, relative
+        to sqrt(ROI area share) (the localized harmonics are that much larger on the ROI than the global ones);
+        1 weighs both alike on the ROI (cactus ROI error 0.0078 at 1; 0.0094 at 1 / sqrt(share), the paper's
+        unweighted Eq. 7).
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """
@@ -119,10 +136,17 @@ class Settings:
     partial_part_eigs: int = 100
     partial_containment: float = 0.9
     roi_transfer: str = "pointwise"
-    cclb_k: int = 40
-    cclb_m: int = 30
+    cclb_k: int = 0
+    cclb_m: int = 0
+    cclb_k_init: int = 20
+    cclb_step: int = 5
+    cclb_ratio: float = 0.9
+    roi_samples: int = 500
+    roi_iters: int = 3
+    lmh_complement: int = 40
     lmh_k: int = 20
     lmh_m: int = 10
+    lmh_complement: int = 40
     lmh_mode: str = "auto"
     lmh_mu: float = 30.0
     lmh_eta: float = 1e4
@@ -159,9 +183,11 @@ class Settings:
             "partial_iters",
             "partial_part_eigs",
             "partial_align_samples",
-            "cclb_k",
-            "cclb_m",
+            "cclb_k_init",
+            "cclb_step",
+            "roi_iters",
             "lmh_k",
+            "lmh_complement",
             "lmh_m",
         ):
             if getattr(self, name) < 1:
@@ -183,11 +209,16 @@ class Settings:
                 f"({self.zoomout_k_final}): least squares on fewer samples than basis functions is underdetermined; "
                 f"got {self.zoomout_samples}"
             )
-        if self.cclb_m > self.cclb_k or self.lmh_m > self.lmh_k:
+        if self.cclb_k < 0 or self.cclb_m < 0 or self.roi_samples < 0:
+            raise ValueError(f"Settings: cclb_k, cclb_m and roi_samples must be >= 0 (0: automatic / none), got "
+                             f"{self.cclb_k}, {self.cclb_m}, {self.roi_samples}")
+        if self.cclb_m > self.consistent_k or self.lmh_m > self.lmh_k:
             raise ValueError(
-                f"Settings: latent sizes cannot exceed their bases (cclb_m {self.cclb_m} <= cclb_k {self.cclb_k}, "
-                f"lmh_m {self.lmh_m} <= lmh_k {self.lmh_k})"
+                f"Settings: latent sizes cannot exceed their bases (cclb_m {self.cclb_m} <= cclb_k "
+                f"{self.consistent_k}, lmh_m {self.lmh_m} <= lmh_k {self.lmh_k})"
             )
+        if not 0 < self.cclb_ratio <= 1:
+            raise ValueError(f"Settings.cclb_ratio must lie in (0, 1], got {self.cclb_ratio}")
         if not 0 < self.partial_containment <= 1:
             raise ValueError(f"Settings.partial_containment must lie in (0, 1], got {self.partial_containment}")
         if not 0 < self.lmh_mass_target < 1:
@@ -200,7 +231,17 @@ class Settings:
     @property
     def n_eigs(self) -> int:
         """Eigenpairs each shape needs."""
-        return max(self.fit_k, self.zoomout_k_final, self.descriptor_k or 0, self.cclb_k)
+        return max(self.fit_k, self.zoomout_k_final, self.descriptor_k or 0, self.consistent_k, self.lmh_complement)
+
+    @property
+    def consistent_k(self) -> int:
+        """The final basis size K of the groupwise and roi stages (cclb_k, or zoomout_k_final when 0)."""
+        return self.cclb_k or self.zoomout_k_final
+
+    @property
+    def latent_ratio(self) -> float:
+        """M / K of the consistent latent bases (cclb_m / K when cclb_m is given, else cclb_ratio)."""
+        return self.cclb_m / self.consistent_k if self.cclb_m else self.cclb_ratio
 
     def as_dict(self) -> dict:
         return asdict(self)

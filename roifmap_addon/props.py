@@ -73,8 +73,11 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
         ),
         default=_DEFAULTS.roi_transfer,
     )
-    cclb_k: IntProperty(name="K", min=4, max=200, default=_DEFAULTS.cclb_k, description="Size of the global maps")
-    cclb_m: IntProperty(name="M", min=1, max=200, default=_DEFAULTS.cclb_m, description="Size of the latent basis")
+    cclb_k: IntProperty(name="K", min=0, max=200, default=_DEFAULTS.cclb_k,
+                        description="Final size of the global maps in the groupwise refinement (0: the pairwise "
+                                    "resolution)")
+    cclb_m: IntProperty(name="M", min=0, max=200, default=_DEFAULTS.cclb_m,
+                        description="Size of the latent basis at the final size (0: 90 % of K)")
     lmh_k: IntProperty(name="K'", min=2, max=100, default=_DEFAULTS.lmh_k, description="Localized harmonics per shape")
     lmh_m: IntProperty(name="M'", min=1, max=100, default=_DEFAULTS.lmh_m, description="Local latent vectors")
     lmh_mode: EnumProperty(

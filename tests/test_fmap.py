@@ -1,5 +1,6 @@
 """Functional-map energy and solvers (dossier §4): each term and its gradient against direct formulas and
-finite differences, the two solvers against each other and against optimality, the frozen first
+finite differences, the three solvers against each other and against optimality, CG's building blocks
+(Kronecker factors, matrix-free Hessian, preconditioner) against dense formulas, the frozen first
 column, the identity optimum on one shape, and the reduced operators' exact properties.
 
 Shapes 1 and 2 differ in vertex count and basis size (k1 = 8, k2 = 11), so a transposed term fails.
@@ -7,10 +8,18 @@ Shapes 1 and 2 differ in vertex count and basis size (k1 = 8, k2 = 11), so a tra
 
 import numpy as np
 import pytest
+from scipy.optimize import fmin_l_bfgs_b
 
+import core.fmap as fmap_module
 from core.descriptors import normalize_l2, wks
 from core.fmap import (
+    DIRECT_MAX_UNKNOWNS,
     FitWeights,
+    _commutator_hessian,
+    _cross_factors,
+    _fd_preconditioner,
+    _hessian_operator,
+    _stacked_commutators,
     absolute_weights,
     face_gradient_operator,
     fit_functional_map,
@@ -148,7 +157,8 @@ def fitted_energy(fm, o1, o2, weights, mask_kind="resolvent"):
 def solved(ops):
     o1, o2 = ops
     weights = FitWeights()
-    return {s: fit_functional_map(o1, o2, weights, first_coefficient=0.7, solver=s) for s in ("direct", "lbfgs")}
+    solvers = ("direct", "lbfgs", "cg")
+    return {s: fit_functional_map(o1, o2, weights, first_coefficient=0.7, solver=s) for s in solvers}
 
 
 def test_solvers_reach_the_same_minimum(ops, solved):
@@ -167,13 +177,28 @@ def test_direct_solution_is_stationary_in_the_free_entries(ops, solved):
     assert np.abs(grad[:, 1:]).max() < 1e-8 * max(1.0, np.abs(grad_start).max())
 
 
-@pytest.mark.parametrize("solver", ["direct", "lbfgs"])
+def test_cg_equals_the_direct_solve(ops, solved):
+    o1, o2 = ops
+    np.testing.assert_allclose(solved["cg"], solved["direct"], atol=1e-8)
+    e_direct, _ = fitted_energy(solved["direct"], o1, o2, FitWeights())
+    e_cg, _ = fitted_energy(solved["cg"], o1, o2, FitWeights())
+    assert e_cg == pytest.approx(e_direct, rel=1e-12)
+
+
+def test_cg_solution_is_stationary_in_the_free_entries(ops, solved):
+    o1, o2 = ops
+    _, grad = fitted_energy(solved["cg"], o1, o2, FitWeights())
+    _, grad_start = fitted_energy(np.zeros((K2, K1)), o1, o2, FitWeights())
+    assert np.abs(grad[:, 1:]).max() < 1e-8 * max(1.0, np.abs(grad_start).max())
+
+
+@pytest.mark.parametrize("solver", ["direct", "lbfgs", "cg"])
 def test_first_column_stays_frozen(solved, solver):
     first = solved[solver][:, 0]
     np.testing.assert_array_equal(first, np.r_[0.7, np.zeros(K2 - 1)])
 
 
-@pytest.mark.parametrize("solver", ["direct", "lbfgs", "auto"])
+@pytest.mark.parametrize("solver", ["direct", "lbfgs", "cg", "auto"])
 @pytest.mark.parametrize(
     "weights",
     [FitWeights(descr=1.0, lap=0.1, dcomm=0.0, orient=0.0), FitWeights()],
@@ -193,9 +218,10 @@ def test_same_shape_same_descriptors_gives_the_identity(self_ops, solver, weight
     np.testing.assert_allclose(fm, np.eye(K2), atol=1e-2)
 
 
-def test_laplacian_term_alone_gives_a_diagonal_map(self_ops):
+@pytest.mark.parametrize("solver", ["direct", "cg"])
+def test_laplacian_term_alone_gives_a_diagonal_map(self_ops, solver):
     o1, o2 = self_ops
-    fm = fit_functional_map(o1, o2, only("lap"), solver="direct")
+    fm = fit_functional_map(o1, o2, only("lap"), solver=solver)
     assert np.abs(fm - np.diag(np.diag(fm))).max() < 1e-8
     assert fm[0, 0] == 1.0
 
@@ -203,6 +229,125 @@ def test_laplacian_term_alone_gives_a_diagonal_map(self_ops):
 def test_unknown_solver_is_rejected(ops):
     with pytest.raises(ValueError, match="solver must be"):
         fit_functional_map(*ops, FitWeights(), solver="newton")
+
+
+def test_auto_solves_small_maps_directly_and_larger_ones_by_cg(ops, ops_60):
+    assert K1 * K2 <= DIRECT_MAX_UNKNOWNS < 60 * 60
+    np.testing.assert_array_equal(
+        fit_functional_map(*ops, FitWeights(), solver="auto"), fit_functional_map(*ops, FitWeights(), solver="direct")
+    )
+    np.testing.assert_array_equal(
+        fit_functional_map(*ops_60, FitWeights(), solver="auto"), fit_functional_map(*ops_60, FitWeights(), solver="cg")
+    )
+
+
+# ---------------------------------------------------------------- CG's building blocks
+
+
+def stacked(ops):
+    o1, o2 = ops
+    return _stacked_commutators(o1, o2, absolute_weights(o1, o2, FitWeights()))
+
+
+def test_cross_factors_reproduce_the_commutator_cross_terms(ops):
+    x1, x2 = stacked(ops)
+    factors_2, factors_1 = _cross_factors(x1, x2)
+    assert factors_2.shape[1:] == (K2, K2) and factors_1.shape[1:] == (K1, K1)
+    assert len(factors_2) == len(factors_1) <= 2 * len(x1)
+    fm = random_fm(3)
+    expected = sum(b @ fm @ a.T + b.T @ fm @ a for a, b in zip(x1, x2, strict=True))
+    got = sum(u @ fm @ v.T for u, v in zip(factors_2, factors_1, strict=True))
+    np.testing.assert_allclose(got, expected, atol=1e-11 * np.abs(expected).max())
+
+
+def test_matrix_free_hessian_equals_the_dense_one(ops):
+    o1, o2 = ops
+    w = absolute_weights(o1, o2, FitWeights())
+    mask = laplacian_mask(o1.evals, o2.evals)
+    x1, x2 = stacked(ops)
+    right = w.descr * o1.descr_coefs @ o1.descr_coefs.T + sum(a @ a.T for a in x1)
+    left = sum(b.T @ b for b in x2)
+    hess = _hessian_operator(right, left, w.lap * mask, *_cross_factors(x1, x2))
+    fm = random_fm(4)
+    # the energy is quadratic: H C = grad(C) - grad(0)
+    g_fm, g_zero = fm_energy(fm, o1, o2, w, mask)[1], fm_energy(np.zeros_like(fm), o1, o2, w, mask)[1]
+    np.testing.assert_allclose(hess(fm), g_fm - g_zero, atol=1e-11 * np.abs(g_fm).max())
+    # and against the dense Hessian of the commutator terms (row-major vec)
+    dense = np.kron(np.eye(K2), w.descr * o1.descr_coefs @ o1.descr_coefs.T) + np.diag(w.lap * mask.ravel())
+    dense += _commutator_hessian(x1, x2)
+    np.testing.assert_allclose(hess(fm).ravel(), dense @ fm.ravel(), atol=1e-11 * np.abs(g_fm).max())
+
+
+def test_preconditioner_is_symmetric_positive_on_the_free_columns(ops):
+    o1, o2 = ops
+    w = absolute_weights(o1, o2, FitWeights())
+    x1, x2 = stacked(ops)
+    right = w.descr * o1.descr_coefs @ o1.descr_coefs.T + sum(a @ a.T for a in x1)
+    left = sum(b.T @ b for b in x2)
+    precondition = _fd_preconditioner(right, left, w.lap * laplacian_mask(o1.evals, o2.evals), x1, x2)
+    r1, r2 = random_fm(5), random_fm(6)
+    z1, z2 = precondition(r1), precondition(r2)
+    assert np.all(z1[:, 0] == 0)
+    assert np.vdot(z1, r2) == pytest.approx(np.vdot(r1, z2), rel=1e-10)
+    r1[:, 0] = 0.0
+    assert np.vdot(r1, precondition(r1)) > 0
+
+
+def test_cg_from_a_start_reaches_the_same_optimum(ops, solved):
+    o1, o2 = ops
+    rng = np.random.default_rng(7)
+    for start in (solved["direct"] + 1e-3 * rng.standard_normal((K2, K1)), 1e3 * rng.standard_normal((K2, K1))):
+        fm = fit_functional_map(o1, o2, FitWeights(), first_coefficient=0.7, solver="cg", start=start)
+        np.testing.assert_allclose(fm, solved["direct"], atol=1e-8)
+
+
+def test_cg_that_stops_early_is_finished_by_lbfgs(ops, solved, monkeypatch):
+    monkeypatch.setattr(fmap_module, "CG_MAX_ITER", 2)
+    fm = fit_functional_map(*ops, FitWeights(), first_coefficient=0.7, solver="cg")
+    np.testing.assert_array_equal(fm[:, 0], np.r_[0.7, np.zeros(K2 - 1)])
+    e_fm, _ = fitted_energy(fm, *ops, FitWeights())
+    e_direct, _ = fitted_energy(solved["direct"], *ops, FitWeights())
+    assert e_fm == pytest.approx(e_direct, rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def ops_60():
+    """Operators of a generated pair at the default fitted size k = 60, P WKS descriptors each."""
+    a, b, _, _ = make_pair(900, 1000, seed=7, deform=0.5)
+    out = []
+    for s in (a, b):
+        spec = compute_spectrum(s.vertices, s.faces, 60)
+        descr = descriptors(spec)
+        out.append(shape_operators(s.vertices, s.faces, spec.evals, spec.evecs, spec.mass, descr))
+    return tuple(out)
+
+
+def test_cg_equals_a_tight_lbfgs_at_k60(ops_60, monkeypatch):
+    o1, o2 = ops_60
+    k = 60
+    w = absolute_weights(o1, o2, FitWeights())
+    mask = laplacian_mask(o1.evals, o2.evals)
+
+    def energy(fm):
+        e, g = fm_energy(fm, o1, o2, w, mask)
+        return e, g[:, 1:]
+
+    def tight_lbfgs(func, x0, maxiter):  # far tighter than pyFM's defaults, which the "lbfgs" solver uses
+        return fmin_l_bfgs_b(func, x0, m=20, factr=1.0, pgtol=1e-13, maxiter=20000, maxfun=40000)
+
+    fm = fit_functional_map(o1, o2, FitWeights(), solver="cg")
+    monkeypatch.setattr(fmap_module, "fmin_l_bfgs_b", tight_lbfgs)
+    tight = fit_functional_map(o1, o2, FitWeights(), solver="lbfgs")
+    (e_fm, g_fm), (e_tight, g_tight) = energy(fm), energy(tight)
+    start = np.zeros((k, k))
+    start[0, 0] = 1.0
+    g_start = np.abs(energy(start)[1]).max()
+    assert np.abs(g_tight).max() < 1e-6 * g_start  # the reference did converge
+    assert e_fm <= e_tight * (1 + 1e-12)
+    assert e_fm == pytest.approx(e_tight, rel=1e-10)
+    np.testing.assert_allclose(fm, tight, atol=1e-5)
+    # and CG is stationary far below L-BFGS's own stopping point
+    assert np.abs(g_fm).max() < 1e-9 * g_start
 
 
 # ---------------------------------------------------------------- operators

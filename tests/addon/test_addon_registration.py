@@ -43,7 +43,7 @@ def test_operators_panels_and_properties_are_registered(bpy):
 def test_panel_defaults_are_the_papers(bpy):
     # the paper's Table/§ values (dossier §18), written out here rather than read from core.Settings
     props = bpy.context.scene.roifmap
-    assert (props.cclb_k, props.cclb_m, props.lmh_k, props.lmh_m) == (40, 30, 20, 10)
+    assert (props.cclb_k, props.cclb_m, props.lmh_k, props.lmh_m) == (0, 0, 20, 10)  # 0: automatic
     assert props.partial_iters == 5
     assert props.roi_transfer == "pointwise"
     assert props.write_mode == "REPLACE"

@@ -1,0 +1,211 @@
+"""The engine of the groupwise and roi stages: multiscale consistent refinement of a network of vertex maps.
+
+Consistent ZoomOut (Huang, Ren, Wonka, Ovsjanikov 2020; dossier §15) on vertex samples: starting from the
+pairwise maps, at growing spectral sizes k it alternates
+  functional maps pulled back by the current vertex maps (least squares on the samples)
+  -> a consistent latent basis of the network (CCLB, core.cclb) with m = ratio * k latent vectors
+  -> vertex maps from the latent embeddings Phi_i Y_i (nearest neighbours between samples).
+In the roi stage each shape's localized harmonics Psi_i join the embedding at every size: their network's
+functional maps are pulled back by the same vertex maps on the samples that carry them, its CCLB Z_i gives
+the block beta Psi_i Z_i (seed Eq. 7), so the ROI's harmonics steer the maps at every scale and the global
+harmonics keep them coherent outside it. The dense vertex maps are recovered afterwards from the final
+embeddings (core.cclb.latent_p2p), one pair at a time, where they are asked for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cclb import CCLB, consistent_latent_basis
+from .maps import fm_from_p2p
+from .network import cclb_edges, reaching
+from .nn import nearest_neighbors
+from .pairwise import zoomout_samples
+from .roi import support
+from .sampling import farthest_point_sampling
+from .settings import Settings
+
+
+@dataclass(frozen=True)
+class LocalBasis:
+    """Localized harmonics of the shapes holding the ROI, in the collection's common units.
+
+    evecs : {i: (N_i, K')} Psi_i; evals : {i: (K',)}; rows : {i: (r_i,) positions in shape i's samples
+    where Psi_i lives (its localized functional maps are pulled back there)}; m : local latent size M'.
+    """
+
+    evecs: dict
+    evals: dict
+    rows: dict
+    m: int
+
+
+@dataclass(frozen=True)
+class ConsistentMaps:
+    """Result of :func:`consistent_zoomout`.
+
+    Y : n arrays (k, m) of the last size; Z : {i: (K', M')} for the shapes with localized harmonics, or None;
+    k : last basis size; sizes : the sizes run; maps : {(i, j): (s_i,) vertex ids on j} at shape i's samples
+    after the last size; cclb, local_cclb : the last CCLBs (diagnostics).
+    """
+
+    Y: list
+    Z: dict | None
+    k: int
+    sizes: list
+    maps: dict
+    cclb: CCLB
+    local_cclb: CCLB | None
+
+
+def schedule(k_start: int, k_final: int, step: int) -> list[int]:
+    """Basis sizes k_start, k_start + step, ..., k_final (k_final always last)."""
+    if step < 1 or k_start < 1 or k_final < k_start:
+        raise ValueError(f"consistent refinement sizes: need 1 <= k_start <= k_final and step >= 1, got "
+                         f"{k_start}, {k_final}, {step}")
+    return list(range(k_start, k_final, step)) + [k_final]
+
+
+def consistent_zoomout(
+    evecs: list,
+    evals: list,
+    samples: list,
+    maps: dict,
+    sizes: list,
+    *,
+    ratio: float = 0.9,
+    weights="adjacency",
+    local: LocalBasis | None = None,
+    beta: float = 1.0,
+    targets: dict | None = None,
+) -> ConsistentMaps:
+    """Multiscale consistent refinement of a network of vertex maps on samples.
+
+    evecs : n arrays (N_i, >= max(sizes)) Phi_i; evals : n arrays (>= max(sizes),); samples : n arrays (s_i,)
+    vertex ids the iterations run on; maps : {(i, j): (s_i,) vertex ids on j}, the vertex map i -> j at
+    samples[i] (the network's edges; any vertex of j, e.g. from the pairwise stage). sizes : ascending basis
+    sizes. ratio : latent size m = max(1, int(ratio * k)) (pyFM's cclb_ratio). weights : CCLB edge weights.
+    local : the roi stage's localized harmonics (None: global only); beta weights their block.
+    targets : optional {(i, j): (s_j,) bool}, the samples of j that may be images of the edge (i, j) (the part
+    of j a partial shape i covers).
+    """
+    n = len(evecs)
+    maps = {e: np.asarray(p, dtype=np.int64) for e, p in maps.items()}
+    for (i, j), p2p in maps.items():
+        if p2p.shape != (len(samples[i]),):
+            raise ValueError(f"edge ({i}, {j}): expected a vertex map at the {len(samples[i])} samples of shape {i}, "
+                             f"got shape {p2p.shape}")
+    rows = [evecs[i][samples[i]] for i in range(n)]
+    local_rows = None if local is None else {i: local.evecs[i][samples[i]] for i in local.evecs}
+    cclb = local_cclb = Z = None
+    for k in sizes:
+        # the functional map j -> i is the pull-back by the vertex map i -> j (dossier §0.1)
+        fms = {(j, i): fm_from_p2p(p2p, evecs[j][:, :k], rows[i][:, :k], None) for (i, j), p2p in maps.items()}
+        cclb = consistent_latent_basis(fms, [lam[:k] for lam in evals], max(1, int(ratio * k)), weights=weights)
+        emb = [rows[i][:, :k] @ cclb.Y[i] for i in range(n)]
+        if local is not None:
+            Z, local_cclb, blocks = _local_step(local, local_rows, maps, weights)
+            emb = [np.hstack([e, beta * blocks.get(i, np.zeros((len(e), local.m)))]) for i, e in enumerate(emb)]
+        maps = {(i, j): _sample_map(emb[i], emb[j], samples[j], None if targets is None else targets.get((i, j)))
+                for (i, j) in maps}
+    return ConsistentMaps(cclb.Y, Z, sizes[-1], list(sizes), maps, cclb, local_cclb)
+
+
+def _local_step(local: LocalBasis, local_rows: dict, maps: dict, weights):
+    """The localized network's CCLB from the current vertex maps; ({i: Z_i}, its CCLB, {i: (s_i, M') blocks})."""
+    shapes = sorted(local.evecs)
+    index = {i: a for a, i in enumerate(shapes)}
+    fms = {}
+    for (i, j), p2p in maps.items():
+        if i in index and j in index and len(local.rows[i]) > local.evecs[i].shape[1]:
+            r = local.rows[i]
+            fms[(index[j], index[i])] = fm_from_p2p(p2p[r], local.evecs[j], local_rows[i][r], None)
+    cclb = consistent_latent_basis(fms, [local.evals[i] for i in shapes], local.m, weights=weights)
+    Z = {i: cclb.Y[index[i]] for i in shapes}
+    return Z, cclb, {i: local_rows[i] @ Z[i] for i in shapes}
+
+
+def _sample_map(emb_i: np.ndarray, emb_j: np.ndarray, samples_j: np.ndarray, allowed: np.ndarray | None) -> np.ndarray:
+    """(s_i,) vertex ids on j: the sample of j (among ``allowed`` ones) with the nearest embedding."""
+    if allowed is None or not allowed.any():
+        return samples_j[nearest_neighbors(emb_j, emb_i)]
+    ids = np.flatnonzero(allowed)
+    return samples_j[ids[nearest_neighbors(emb_j[ids], emb_i)]]
+
+
+def consistent_stages(members, refined, local, partial: bool, settings: Settings, last_stage: str, roi_share: float,
+                      warnings: list) -> tuple[dict, CCLB, CCLB | None]:
+    """The groupwise stage (global harmonics) and, with last_stage "roi", the roi stage (global and localized).
+
+    members : the refined shapes (core.network.Member, shape 0 the reference); refined : their EdgeMaps;
+    local : per shape its LocalHarmonics or None (no ROI on it); roi_share : the ROI's share of the reference's
+    area. Returns ({stage: per shape the (N_i, d) latent embedding its dense vertex maps are read from},
+    the groupwise stage's last CCLB, the roi stage's last localized CCLB or None).
+    """
+    k_final = settings.consistent_k
+    sizes = schedule(min(settings.cclb_k_init, k_final), k_final, settings.cclb_step)
+    evecs = [m.spectrum.evecs[:, :k_final] / np.sqrt(m.ratio) for m in members]
+    evals = [m.spectrum.evals[:k_final] / m.ratio for m in members]
+    samples = [_samples(m.vertices, settings) for m in members]
+    network = cclb_edges(refined, members, partial)
+    start = {(i, j): refined.on((i, j), samples[i]) for i, j in network}
+    run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
+                             weights=settings.cycle_weights)
+    embeddings = {"groupwise": [e @ y for e, y in zip(evecs, run.Y, strict=True)]}
+    if last_stage != "roi":
+        return embeddings, run.cclb, None
+    with_roi = _local_network(local, network)
+    if len(with_roi) < 2:
+        warnings.append("fewer than two shapes hold the ROI: the 'roi' stage equals 'groupwise'")
+        embeddings["roi"] = embeddings["groupwise"]
+        return embeddings, run.cclb, None
+    basis, samples_roi = _local_basis(members, local, with_roi, samples, settings)
+    # the roi stage goes on from the groupwise maps, with the ROI samples added, over the last sizes
+    emb = [e[s] for e, s in zip(embeddings["groupwise"], samples_roi, strict=True)]
+    start = {(i, j): samples_roi[j][nearest_neighbors(emb[j], emb[i])] for i, j in network}
+    # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
+    # harmonics: scaled back, beta = 1 weighs both blocks alike on the ROI
+    beta = settings.latent_beta * np.sqrt(roi_share)
+    roi_run = consistent_zoomout(evecs, evals, samples_roi, start, sizes[-settings.roi_iters:],
+                                 ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta)
+    embeddings["roi"] = [
+        np.hstack([e @ y, beta * (basis.evecs[i] @ roi_run.Z[i] if i in basis.evecs else np.zeros((len(e), basis.m)))])
+        for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))
+    ]
+    return embeddings, run.cclb, roi_run.local_cclb
+
+
+def _local_network(local, network) -> list[int]:
+    """Shapes with localized harmonics joined to the reference by edges between such shapes (a localized
+    network must be connected; a shape outside it keeps a zero localized block)."""
+    holding = {i for i, h in enumerate(local) if h is not None}
+    edges = [(i, j) for i, j in network if i in holding and j in holding]
+    return sorted(reaching(edges + [(j, i) for i, j in edges], 0)) if 0 in holding else []
+
+
+def _local_basis(members, local, with_roi, samples, settings: Settings) -> tuple[LocalBasis, list]:
+    """The localized harmonics in common units and each shape's samples with settings.roi_samples farthest-point
+    samples of the harmonics' support added (the localized maps are pulled back there)."""
+    psi, nus, rows, samples_roi = {}, {}, {}, list(samples)
+    for i in with_roi:
+        ratio = members[i].ratio
+        psi[i], nus[i] = local[i].evecs / np.sqrt(ratio), local[i].evals / ratio
+        held = support(psi[i], members[i].spectrum.mass * ratio)
+        extra = held[farthest_point_sampling(members[i].vertices[held], settings.roi_samples, seed=settings.seed)]
+        samples_roi[i] = np.union1d(samples[i], extra)
+        rows[i] = np.flatnonzero(np.isin(samples_roi[i], held))
+    k_local = min(p.shape[1] for p in psi.values())
+    basis = LocalBasis({i: p[:, :k_local] for i, p in psi.items()}, {i: v[:k_local] for i, v in nus.items()}, rows,
+                       min(settings.lmh_m, k_local))
+    return basis, samples_roi
+
+
+def _samples(vertices: np.ndarray, settings: Settings) -> np.ndarray:
+    """(s,) sorted vertex ids the consistent refinement runs on: ZoomOut's samples, or every vertex."""
+    picked = zoomout_samples(vertices, settings)
+    return np.arange(len(vertices)) if picked is None else np.sort(picked)
+
+
+__all__ = ["ConsistentMaps", "LocalBasis", "consistent_stages", "consistent_zoomout", "schedule"]

@@ -1,0 +1,341 @@
+"""The pairwise stage of a collection: its network of directed vertex-map edges and the maps on them.
+
+The network is the one of paper Fig. 2 (reference <-> every instance, consecutive instances) or the keys of
+the user's initial maps. Each edge's initial map comes from match_pair's chain (full shapes prepared once;
+partial pairs with the smaller shape as the part, nested scans only) or from the user, and is refined by
+ZoomOut or, for partial pairs, by the extrinsic refinement or Bidirectional Partial ZoomOut. ``EdgeMaps``
+holds the refined maps, keeping ZoomOut's edges as functional maps until a dense vertex map is asked for.
+Shapes enter as ``Member``s: validated meshes with their spectra in the collection's common units.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
+from .mesh import MeshReport, p2p_from_user
+from .pairwise import PreparedShape, match_pair, match_prepared, prepare_full_shape, zoomout_samples
+from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings
+from .spectra import Spectrum
+from .zoomout import zoomout
+
+# what a failing pair raises (bad geometry for the chain, a degenerate part, a solver breakdown): the pair is
+# dropped and reported, the rest of the collection goes on
+MATCH_ERRORS = (ValueError, np.linalg.LinAlgError, RuntimeError)
+
+
+@dataclass
+class Member:
+    """One validated shape in the groupwise step's common units.
+
+    In a partial collection every shape is expressed in the units of the unit-area reference (its
+    spectrum rescaled by ``ratio`` = area_i / area_0), so functional maps between parts and the full shape
+    keep their slanted, norm-preserving structure; in a full collection ``ratio`` is 1 (unit area each).
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    report: MeshReport
+    spectrum: Spectrum
+    ratio: float
+
+    @property
+    def n(self) -> int:
+        return len(self.vertices)
+
+    def basis(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(evals (k,), evecs (N, k), mass (N,)) in the common units."""
+        s = self.spectrum
+        return s.evals[:k] / self.ratio, s.evecs[:, :k] / np.sqrt(self.ratio), s.mass * self.ratio
+
+
+class EdgeMaps:
+    """The pairwise stage's vertex maps by directed edge (i, j), between the clean meshes.
+
+    An edge that ZoomOut refined on vertex samples is kept as its final functional map C_ji and its vertex
+    map on the samples: the dense vertex map costs a nearest-neighbour search over all vertices of both
+    shapes (most of a subsampled ZoomOut's time), so it is recovered only where it is used (the ROI
+    transfer's paths, the pairwise stage's answers), and the consistent refinement (core.groupwise) starts
+    from the map on the samples.
+    """
+
+    def __init__(self):
+        self._dense: dict[tuple[int, int], np.ndarray] = {}
+        self._pending: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._sampled: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def __setitem__(self, key, p2p_ij: np.ndarray) -> None:
+        self._dense[key] = p2p_ij
+
+    def add_sampled(self, key, fm_ji, evecs_j, evecs_i, samples_i, p2p_samples) -> None:
+        """Edge i -> j as fm_ji (k, k) with the bases it maps (evecs_j (n_j, >=k), evecs_i (n_i, >=k)) and its
+        vertex map on samples_i (s,): p2p_samples (s,) vertex ids on j."""
+        self._pending[key] = (fm_ji, evecs_j, evecs_i)
+        self._sampled[key] = (samples_i, p2p_samples)
+
+    def __contains__(self, key) -> bool:
+        return key in self._dense or key in self._pending
+
+    def __iter__(self):
+        return iter(sorted(set(self._dense) | set(self._pending)))
+
+    def __len__(self) -> int:
+        return len(set(self._dense) | set(self._pending))
+
+    def __getitem__(self, key) -> np.ndarray:
+        """(n_i,) the dense vertex map i -> j (recovered now if it was kept as a functional map)."""
+        if key in self._pending:
+            fm_ji, evecs_j, evecs_i = self._pending.pop(key)
+            self._dense[key] = p2p_from_fm(fm_ji, evecs_j, evecs_i)
+        return self._dense[key]
+
+    def on(self, key, rows: np.ndarray) -> np.ndarray:
+        """(r,) the vertex map i -> j at the vertices ``rows`` of i: from the edge's map on its samples where a
+        row is one of them (whether or not the dense map was recovered since, so that the answer does not
+        depend on what else was asked), from its functional map elsewhere."""
+        samples_i, p2p_samples = self._sampled.get(key, (np.zeros(0, dtype=np.int64), None))
+        if not len(samples_i):
+            return self.at(key, rows)
+        where = np.full(int(max(rows.max(), samples_i.max())) + 1, -1, dtype=np.int64)
+        where[samples_i] = np.arange(len(samples_i))
+        pos = where[rows]
+        out = np.empty(len(rows), dtype=np.int64)
+        out[pos >= 0] = p2p_samples[pos[pos >= 0]]
+        if (pos < 0).any():
+            out[pos < 0] = self.at(key, rows[pos < 0])
+        return out
+
+    def at(self, key, rows: np.ndarray) -> np.ndarray:
+        """(r,) the vertex map i -> j at the vertices ``rows`` of i, without recovering it elsewhere."""
+        if key in self._pending:
+            fm_ji, evecs_j, evecs_i = self._pending[key]
+            return p2p_from_fm(fm_ji, evecs_j, evecs_i[rows])
+        return self[key][rows]
+
+    def renumbered(self, position: dict) -> EdgeMaps:
+        """The edges between refined shapes, keyed by their positions."""
+        out = EdgeMaps()
+        for name in ("_dense", "_pending", "_sampled"):
+            getattr(out, name).update(renumbered(getattr(self, name), position))
+        return out
+
+
+def network_edges(n: int) -> list[tuple[int, int]]:
+    """The network of paper Fig. 2 as directed vertex-map edges: reference <-> every instance and
+    consecutive instances, both directions."""
+    star = [(0, i) for i in range(1, n)] + [(i, 0) for i in range(1, n)]
+    chain = [(i, i + 1) for i in range(1, n - 1)] + [(i + 1, i) for i in range(1, n - 1)]
+    return sorted(star + chain)
+
+
+def match_network(members, edges, partial, settings, report, warnings):
+    """Initial and refined vertex maps on every edge with match_pair's chain, one fit per unordered pair.
+
+    Full shapes are prepared once (descriptors and the fit's operators) and matched pair by pair. In a
+    partial collection the reference is the full shape of its pairs; of two instances the paper takes S_i
+    as full and S_{i+1} as the part, we take the one of smaller area as the part (FSPM assumes the part is
+    contained in the full shape, and a later scan can cover more); two instances whose coverages of the
+    reference are not nested (Settings.partial_containment) are not matched directly.
+    """
+    pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})  # the reference's pairs first
+    initial, refined, covered = {}, EdgeMaps(), {}
+    ready: dict[int, PreparedShape] = {}
+    fm_to_ref: dict[int, np.ndarray] = {}  # fitted fm_x0 of the reference's pairs
+    for count, (i, j) in enumerate(pairs):
+        report(0.15 + 0.6 * count / len(pairs), f"pairwise maps {members[j].name} <-> {members[i].name}")
+        a, b = part_and_full(members, i, j) if partial else (j, i)
+        if partial and a in covered and b in covered:
+            mass_0 = members[0].spectrum.mass
+            inside = float(mass_0[covered[a] & covered[b]].sum() / mass_0[covered[a]].sum())
+            if inside < settings.partial_containment:
+                warnings.append(f"{members[a].name} <-> {members[b].name} not matched directly: only "
+                                f"{100 * inside:.0f} % of {members[a].name} lies on {members[b].name} (partial "
+                                "matching needs the part inside the other shape); they are joined through the "
+                                "reference")
+                continue
+        try:
+            if partial:
+                # the clean meshes: cleaning them again is the identity, so the maps stay on clean vertices
+                pm = match_pair((members[a].vertices, members[a].faces), (members[b].vertices, members[b].faces),
+                                settings=settings, partial=True, names=(members[a].name, members[b].name))
+            else:
+                for x in (a, b):
+                    if x not in ready:
+                        m = members[x]
+                        ready[x] = prepare_full_shape(m.vertices, m.faces, m.report, m.spectrum, settings)
+                # a -> 0 -> b, with fm_0b ~ fm_b0^T (near-isometric): the fit of an instance pair starts there
+                start = fm_to_ref[b].T @ fm_to_ref[a] if a in fm_to_ref and b in fm_to_ref else None
+                pm = match_prepared(ready[a], ready[b], settings, fm_start=start)
+                if b == 0:
+                    fm_to_ref[a] = pm.fm_ab
+        except MATCH_ERRORS as exc:
+            warnings.append(f"matching {members[a].name} <-> {members[b].name} failed: {exc}")
+            continue
+        warnings.extend(w for w in pm.warnings if w not in warnings)
+        if partial and b == 0:
+            covered[a] = pm.covered_b
+        initial[(a, b)], initial[(b, a)] = pm.initial_ab, pm.initial_ba
+        refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
+    return initial, refined, covered
+
+
+def check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> dict[tuple[int, int], np.ndarray]:
+    """The user's maps {(i, j): (N_user_i,) user vertex ids on j}, checked, as maps between the clean meshes
+    (members, cleans: {i: ...} of the shapes that were prepared; maps touching a failed shape are dropped)."""
+    if not isinstance(initial_maps, dict) or not initial_maps:
+        raise ValueError("initial_maps must be a non-empty dict {(i, j): vertex ids on shape j, one per vertex of i}")
+    out = {}
+    for key, value in initial_maps.items():
+        if not (isinstance(key, tuple) and len(key) == 2 and all(isinstance(x, (int, np.integer)) for x in key)):
+            raise ValueError(f"initial_maps: keys must be (i, j) shape index pairs, got {key!r}")
+        i, j = int(key[0]), int(key[1])
+        if not (0 <= i < n and 0 <= j < n) or i == j:
+            raise ValueError(f"initial_maps: key {key} must name two different shapes in [0, {n})")
+        if i in failed or j in failed:
+            warnings.append(f"initial_maps[{key}] is not used: shape {i if i in failed else j} failed")
+            continue
+        p2p = np.asarray(value)
+        n_i, n_j = len(cleans[i].from_user), len(cleans[j].from_user)
+        if p2p.shape != (n_i,) or not np.issubdtype(p2p.dtype, np.integer):
+            raise ValueError(
+                f"initial_maps[{key}]: expected ({n_i},) integers (a vertex of {members[j].name} for each "
+                f"vertex of {members[i].name}), got {p2p.dtype} {p2p.shape}"
+            )
+        if p2p.min() < 0 or p2p.max() >= n_j:
+            raise ValueError(f"initial_maps[{key}]: vertex ids must lie in [0, {n_j}) ({members[j].name})")
+        out[(i, j)] = p2p_from_user(p2p.astype(np.int64), cleans[i], cleans[j])
+    # connected when maps are taken in either direction
+    joined = reaching(list(out) + [(j, i) for i, j in out], 0)
+    missing = [members[i].name for i in sorted(set(members) - joined)]
+    if missing:
+        raise ValueError(f"initial_maps: the network does not connect {', '.join(missing)} to the reference")
+    return out
+
+
+def refine_given(initial, members, partial, settings, report, warnings):
+    """Pairwise refinement of the user's maps: ZoomOut per edge (full shapes); per partial pair (the smaller
+    shape is the part; a missing direction is the inversion) the extrinsic refinement or Bidirectional
+    Partial ZoomOut (Settings.partial_refine)."""
+    refined, covered = EdgeMaps(), {}
+    if not partial:
+        k0, k_final = settings.zoomout_k_init, settings.zoomout_k_final
+        samples = {i: zoomout_samples(m.vertices, settings) for i, m in members.items()}
+        for count, (i, j) in enumerate(sorted(initial)):
+            report(0.15 + 0.6 * count / len(initial), f"ZoomOut {members[i].name} -> {members[j].name}")
+            spec_i, spec_j = members[i].spectrum, members[j].spectrum
+            fm_ji = fm_from_p2p(initial[(i, j)], spec_j.evecs[:, :k0], spec_i.evecs[:, :k0], spec_i.mass)
+            # zoomout runs dense unless both shapes are subsampled
+            fm_ji, p2p_ij = zoomout(fm_ji, spec_j.evecs, spec_i.evecs, spec_i.mass, k_final=k_final,
+                                    step=settings.zoomout_step, samples_1=samples[j], samples_2=samples[i],
+                                    dense=False)
+            if samples[i] is None or samples[j] is None:
+                refined[(i, j)] = p2p_ij
+            else:
+                refined.add_sampled((i, j), fm_ji, spec_j.evecs[:, :k_final], spec_i.evecs[:, :k_final], samples[i],
+                                    p2p_ij)
+        return refined, covered
+    pairs = sorted({(min(i, j), max(i, j)) for i, j in initial})
+    for count, (a, b) in enumerate(pairs):
+        m, f = part_and_full(members, a, b)
+        report(0.15 + 0.6 * count / len(pairs), f"partial refinement {members[m].name} <-> {members[f].name}")
+        p2p_mf = initial.get((m, f))
+        p2p_fm = initial.get((f, m))
+        # a missing direction starts from the inversion (paper §3.1), recorded as that edge's initial map
+        if p2p_mf is None:
+            p2p_mf = initial[(m, f)] = invert_p2p(p2p_fm, members[m].n, fill=settings.inversion_fill,
+                                                  seed=settings.seed)[0]
+        if p2p_fm is None:
+            p2p_fm = initial[(f, m)] = invert_p2p(p2p_mf, members[f].n, fill=settings.inversion_fill,
+                                                  vertices_i=members[f].vertices, seed=settings.seed)[0]
+        part, full = members[m], members[f]
+        try:
+            if settings.partial_refine == "extrinsic":
+                # the user's part -> full matches (given or inverted) seed the rigid alignment
+                result = extrinsic_with_settings([p2p_mf], (part.vertices, part.faces), (full.vertices, full.faces),
+                                                 part.spectrum, full.spectrum, settings)
+            else:
+                result = bidirectional_partial_zoomout(p2p_mf, p2p_fm, part.spectrum, full.spectrum,
+                                                       k_full=settings.partial_k_full, n_iter=settings.partial_iters,
+                                                       k_init=settings.partial_k_init)
+        except MATCH_ERRORS as exc:
+            warnings.append(f"refining {members[m].name} <-> {members[f].name} failed: {exc}")
+            continue
+        refined[(m, f)], refined[(f, m)] = result.p2p_mn, result.p2p_nm
+        if f == 0:
+            covered[m] = covered_vertices(result.p2p_mn, members[0].vertices, members[0].faces)
+    return refined, covered
+
+
+def part_and_full(members, i: int, j: int) -> tuple[int, int]:
+    """(part, full) of a partial pair: the reference is always full, otherwise the smaller shape is the part."""
+    if 0 in (i, j):
+        return (j, i) if i == 0 else (i, j)
+    return (i, j) if members[i].spectrum.scale < members[j].spectrum.scale else (j, i)
+
+
+def renumbered(maps: dict, position: dict) -> dict:
+    """The maps between refined shapes, keyed by their positions."""
+    return {(position[i], position[j]): m for (i, j), m in maps.items() if i in position and j in position}
+
+
+def reaching(edges, target: int) -> set[int]:
+    """Shapes with a directed path of vertex maps to ``target`` (what carrying the ROI over needs)."""
+    incoming: dict[int, list[int]] = {}
+    for i, j in edges:
+        incoming.setdefault(j, []).append(i)
+    seen, todo = {target}, [target]
+    while todo:
+        for a in incoming.get(todo.pop(), []):
+            if a not in seen:
+                seen.add(a)
+                todo.append(a)
+    return seen
+
+
+def reference_paths(edges, n: int) -> dict[tuple[int, int], list[int]]:
+    """Shortest directed paths i -> 0 and 0 -> i through the network's vertex maps (breadth first)."""
+    forward = {i: [] for i in range(n)}
+    backward = {i: [] for i in range(n)}
+    for i, j in edges:
+        forward[i].append(j)
+        backward[j].append(i)
+    paths = {}
+    for start, adjacent, to_key in ((0, forward, lambda i: (0, i)), (0, backward, lambda i: (i, 0))):
+        parent = {start: None}
+        queue = deque([start])
+        while queue:
+            a = queue.popleft()
+            for b in sorted(adjacent[a]):
+                if b not in parent:
+                    parent[b] = a
+                    queue.append(b)
+        for i in range(1, n):
+            if i not in parent:
+                continue  # e.g. a user network of maps into the reference only: no path 0 -> i
+            chain = [i]
+            while chain[-1] != start:
+                chain.append(parent[chain[-1]])
+            # forward search: chain runs i <- ... <- 0, the path 0 -> i is its reverse
+            paths[to_key(i)] = chain[::-1] if adjacent is forward else chain
+    return paths
+
+
+def compose(maps, path: list[int], n_start: int) -> np.ndarray:
+    image = np.arange(n_start, dtype=np.int64)
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        image = maps[(a, b)][image]
+    return image
+
+
+def cclb_edges(refined, members, partial: bool) -> list[tuple[int, int]]:
+    """The vertex-map edges the CCLB networks are built from. In a partial collection only part -> full
+    maps: a map from the full shape into a part is arbitrary where the part has no counterpart, and the
+    functional map it pulls back (part -> full) would tie the latent functions there to noise."""
+    return [(i, j) for i, j in refined if not partial or part_and_full(members, i, j)[0] == i]
+
+
+__all__ = ["EdgeMaps", "MATCH_ERRORS", "Member", "network_edges"]
