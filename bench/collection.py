@@ -35,7 +35,6 @@ import json
 import os
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -109,14 +108,13 @@ class Collection:
     {(i, j): (N_i,) vertex ids on j}, optional truth rows [(m,) per shape, row k matching across shapes] or
     truth pairs {i: ((m_i,) vertices of shape i, (m_i,) their true vertices on the reference)} (partial
     instances), the ROI rule (a sentence), its center vertex on the reference and area fraction, our
-    Settings, and optional extra Settings whose groupwise and roi stages are shown as extra rows (same ROI,
-    same initial maps). `partial`: refined with refine_collection(..., partial=True)."""
+    Settings. `partial`: refined with refine_collection(..., partial=True)."""
 
     def __init__(self, key, names, shapes, roi_rule, roi_center, settings, initial_maps=None, truth_rows=None,
-                 extra_settings=None, truth_pairs=None, partial=False, roi_area=ROI_AREA_FRACTION, columns=None):
+                 truth_pairs=None, partial=False, roi_area=ROI_AREA_FRACTION, columns=None):
         self.key, self.names, self.shapes = key, names, shapes
         self.roi_rule, self.roi_center, self.settings = roi_rule, int(roi_center), settings
-        self.initial_maps, self.truth_rows, self.extra_settings = initial_maps, truth_rows, extra_settings
+        self.initial_maps, self.truth_rows = initial_maps, truth_rows
         self.truth_pairs, self.partial, self.roi_area = truth_pairs, partial, roi_area
         self.columns = columns  # short table headers, one per instance (default: from the names)
 
@@ -134,8 +132,8 @@ class Collection:
 def load_camel(data_dir):
     """camel_gallop with its 30 noisy maps; None when absent.
 
-    Our ZoomOut runs 30 -> 80 and our global CCLB has pyFM's final sizes (K = 80, M = int(0.9 x 80) = 72), so
-    both latent bases resolve the same frequencies; the default sizes (K = 40, M = 30) are the extra rows.
+    Our ZoomOut runs 30 -> 80 (pyFM's); the groupwise stages' automatic sizes then end at pyFM's final ones
+    (K = 80, M = int(0.9 x 80) = 72), so both latent bases resolve the same frequencies.
     """
     folder = data_dir / "camel_gallop"
     if not folder.is_dir():
@@ -146,10 +144,9 @@ def load_camel(data_dir):
     V = shapes[0][0]
     # y is up and the head points to +z in these files: the snout tip is the farthest vertex up and forward
     center = int(np.argmax(V[:, 1] + V[:, 2]))
-    defaults = Settings(zoomout_k_init=PYFM_K_INIT, zoomout_k_final=PYFM_K_FINAL)
-    settings = replace(defaults, cclb_k=PYFM_K_FINAL, cclb_m=int(PYFM_CCLB_RATIO * PYFM_K_FINAL))
+    settings = Settings(zoomout_k_init=PYFM_K_INIT, zoomout_k_final=PYFM_K_FINAL)
     rule = "head: ball around the snout tip, argmax(y + z) on camel-gallop-01 (y up, head towards +z)"
-    return Collection("camel", names, shapes, rule, center, settings, initial_maps=maps, extra_settings=defaults)
+    return Collection("camel", names, shapes, rule, center, settings, initial_maps=maps)
 
 
 def load_cactus(data_dir, n_shapes):
@@ -307,7 +304,8 @@ def run_pyfm_pairwise(meshes, vertex_maps):
 
 def sizes(settings):
     """The global CCLB sizes of a Settings, as a row label: "[K 80, M 72]"."""
-    return f"[K {settings.cclb_k}, M {settings.cclb_m}]"
+    k = settings.consistent_k
+    return f"[K {k}, M {max(1, int(settings.latent_ratio * k))}]"
 
 
 def score_cycles(col, maps_by_row, roi_masks, method, every):
@@ -422,7 +420,6 @@ def run_collection(col, method, every, with_pyfm_pairwise):
     labels = {row: LABELS[row] for row in rows}
     for stage in ("groupwise", "roi"):
         labels[stage] = f"{LABELS[stage]} {sizes(col.settings)}"
-    extra_timings = None if col.extra_settings is None else add_extra_rows(col, roi_faces, rows, labels, seconds)
 
     # pyFM on the shapes we refined (a failed instance has no initial maps), re-indexed 0..n-1
     alive = [0, *instances]
@@ -473,7 +470,6 @@ def run_collection(col, method, every, with_pyfm_pairwise):
                   "(bbox_*) and / sqrt(its area) (area_*); *_roi: the truth rows whose reference vertex lies in "
                   "the reference ROI (None for an instance without any: left out of the ROI mean)"),
         "settings_ours": col.settings.as_dict(),
-        "settings_extra": None if col.extra_settings is None else col.extra_settings.as_dict(),
         "labels": labels,
         "edges": [list(e) for e in result.edges],
         "failed": failed,
@@ -484,7 +480,6 @@ def run_collection(col, method, every, with_pyfm_pairwise):
         "seconds": seconds,
         "timings_ours": {"wall": ours_wall, **timings},
         "timings_groupwise_alone": groupwise_timings,
-        "timings_extra": extra_timings,
         "timings_pyfm": pyfm_timings,
         "pyfm_error": pyfm_error,
         "pyfm_weight_type": pyfm_weights,
@@ -497,18 +492,6 @@ def run_collection(col, method, every, with_pyfm_pairwise):
     record["wall_seconds"] = time.perf_counter() - t_collection
     record["load_start"], record["load_end"] = list(load_start), list(os.getloadavg())
     return record
-
-
-def add_extra_rows(col, roi_faces, rows, labels, seconds):
-    """Run refine_collection with col.extra_settings and add its groupwise and roi stages as rows
-    "groupwise_extra" and "roi_extra" (in place); returns its wall time and diagnostics timings."""
-    extra, wall = run_ours(col, roi_faces, col.extra_settings)
-    print(f"ours ({sizes(col.extra_settings)}): {wall:.1f} s", flush=True)
-    for stage in ("groupwise", "roi"):
-        rows[f"{stage}_extra"] = {e: extra.vertex_map(*e, stage=stage) for e in extra.edges}
-        labels[f"{stage}_extra"] = f"{LABELS[stage]} {sizes(col.extra_settings)}"
-        seconds[f"{stage}_extra"] = wall
-    return {"wall": wall, **{k: float(v) for k, v in extra.diagnostics["timings"].items()}}
 
 
 def partial_targets(mean):
@@ -624,8 +607,6 @@ def print_record(key, record):
     if record["timings_groupwise_alone"]:
         print("  ours, groupwise alone, by stage: " + ", ".join(
             f"{k} {v:.1f}" for k, v in record["timings_groupwise_alone"].items() if k != "same_maps_as_full_call"))
-    if record["timings_extra"]:
-        print("  ours, extra rows, by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in record["timings_extra"].items()))
     print("  pyFM by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in record["timings_pyfm"].items()))
     lmh = [s["lmh"] for s in record["lmh"] if isinstance(s, dict) and s.get("lmh")]
     if lmh:

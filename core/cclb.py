@@ -255,7 +255,10 @@ def _smallest_eigenpairs(W: sp.csr_matrix, count: int) -> tuple[np.ndarray, np.n
     size = W.shape[0]
     # shift-invert Lanczos wins only for a few pairs (nK = 4000: 60 pairs 5x faster, 300 pairs 3x slower)
     if size <= DENSE_MAX_SIZE or count > size // SPARSE_MAX_FRACTION:
-        return scipy.linalg.eigh(W.toarray(), subset_by_index=[0, count - 1])
+        # divide and conquer on the whole spectrum: the subset driver (MRRR) slows down several-fold on the
+        # cluster of near-zero eigenvalues a nearly consistent network has
+        evals, evecs = scipy.linalg.eigh(W.toarray(), driver="evd")
+        return evals[:count], evecs[:, :count]
     # shift-invert just below 0: W is singular (the constant latent vector), W - sigma I is not
     sigma = -1e-6 * max(1.0, float(W.diagonal().mean()))
     evals, evecs = sla.eigsh(W.tocsc(), k=count, sigma=sigma, which="LM")

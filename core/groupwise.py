@@ -162,16 +162,19 @@ def consistent_stages(members, refined, local, partial: bool, settings: Settings
         embeddings["roi"] = embeddings["groupwise"]
         return embeddings, run.cclb, None
     basis, samples_roi = _local_basis(members, local, with_roi, samples, settings)
-    # the roi stage goes on from the groupwise maps, with the ROI samples added, over the last sizes
-    emb = [e[s] for e, s in zip(embeddings["groupwise"], samples_roi, strict=True)]
-    start = {(i, j): samples_roi[j][nearest_neighbors(emb[j], emb[i])] for i, j in network}
+    # the roi stage starts again from the pairwise maps, at a larger first size than the groupwise stage: the
+    # restart from a coarse size corrects gross errors but blurs fine matches the pairwise maps hold (cats: 55 %
+    # of the head's truth rows exact after ZoomOut, 30 % after the groupwise stage), and the ROI needs those
+    start = {(i, j): refined.on((i, j), samples_roi[i]) for i, j in network}
+    roi_sizes = schedule(min(settings.roi_k_init, k_final), k_final, settings.cclb_step)
     # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
-    # harmonics: scaled back, beta = 1 weighs both blocks alike on the ROI
+    # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI
     beta = settings.latent_beta * np.sqrt(roi_share)
-    roi_run = consistent_zoomout(evecs, evals, samples_roi, start, sizes[-settings.roi_iters:],
+    roi_run = consistent_zoomout(evecs, evals, samples_roi, start, roi_sizes,
                                  ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta)
     embeddings["roi"] = [
-        np.hstack([e @ y, beta * (basis.evecs[i] @ roi_run.Z[i] if i in basis.evecs else np.zeros((len(e), basis.m)))])
+        np.hstack([e[:, :roi_run.k] @ y,
+                   beta * (basis.evecs[i] @ roi_run.Z[i] if i in basis.evecs else np.zeros((len(e), basis.m)))])
         for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))
     ]
     return embeddings, run.cclb, roi_run.local_cclb

@@ -10,17 +10,22 @@ def farthest_point_sampling(points: np.ndarray, n_samples: int, *, seed: int = 0
     n = len(points)
     if n_samples >= n:
         return np.arange(n)
-    pts = np.ascontiguousarray(points - points.mean(axis=0))
-    half_sq = 0.5 * np.einsum("nd,nd->n", pts, pts)
+    # columns as separate arrays: the per-sample update is then plain element-wise arithmetic; as a (n, d) @ (d,)
+    # product it went to a threaded BLAS gemv whose start-up cost dominates (25x slower on 2 busy cores)
+    cols = [np.ascontiguousarray(c) for c in np.asarray(points, dtype=np.float64).T]
     chosen = np.empty(n_samples, dtype=np.int64)
     chosen[0] = np.random.default_rng(seed).integers(n)
-    # |x - c|^2 / 2 = |x|^2 / 2 + |c|^2 / 2 - x.c : one matrix-vector product per sample
-    dist = half_sq + half_sq[chosen[0]] - pts @ pts[chosen[0]]
-    step = np.empty(n)
+    dist = _squared_distance(cols, chosen[0])
     for i in range(1, n_samples):
         c = int(np.argmax(dist))
         chosen[i] = c
-        np.dot(pts, pts[c], out=step)
-        np.subtract(half_sq + half_sq[c], step, out=step)
-        np.minimum(dist, step, out=dist)
+        np.minimum(dist, _squared_distance(cols, c), out=dist)
     return chosen
+
+
+def _squared_distance(cols: list, c: int) -> np.ndarray:
+    """(n,) squared Euclidean distances from point c to every point, the points given as d columns (n,)."""
+    out = np.square(cols[0] - cols[0][c])
+    for col in cols[1:]:
+        out += np.square(col - col[c])
+    return out

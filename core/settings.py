@@ -78,7 +78,9 @@ class Settings:
         vertices vs 0.0271 from 20), a step of 10 loses 5-10 %.
       roi_samples: farthest-point samples of each shape's ROI (the support of its localized harmonics) added
         to the samples in the roi stage, which pulls the localized maps back there.
-      roi_iters: the roi stage continues from the groupwise maps over the last roi_iters sizes.
+      roi_k_init: first basis size of the roi stage, which runs the same refinement from the pairwise maps with
+        the localized harmonics joining the embedding at every size (cats, 5 shapes, ROI error: pairwise 0.0064,
+        roi from 40 0.0067, from the groupwise maps 0.0088-0.0106).
       lmh_k, lmh_m: number K' of localized manifold harmonics per shape and M' of local latent vectors
         (paper: K' = 20, M' = 6-10).
       lmh_mode: "auto" (per shape, the smallest locality weight whose harmonics keep on average at least
@@ -96,9 +98,10 @@ class Settings:
       lmh_complement: the localized harmonics are orthogonal to this many global harmonics (of the reference's
         band on a part).
       latent_beta: weight of the local (LMH) block against the global block in the pointwise recovery, relative
-        to sqrt(ROI area share) (the localized harmonics are that much larger on the ROI than the global ones);
-        1 weighs both alike on the ROI (cactus ROI error 0.0078 at 1; 0.0094 at 1 / sqrt(share), the paper's
-        unweighted Eq. 7).
+        to sqrt(ROI area share) (the localized harmonics are that much larger on the ROI than the global ones,
+        so 1 weighs a localized and a global function alike there; the paper's unweighted Eq. 7 is
+        1 / sqrt(share)). With 10 localized against 90 global latent vectors, 4 lets the localized block
+        lead on the ROI, as the paper's single pass at K 40 / M 30 did.
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """
@@ -142,7 +145,7 @@ class Settings:
     cclb_step: int = 5
     cclb_ratio: float = 0.9
     roi_samples: int = 500
-    roi_iters: int = 3
+    roi_k_init: int = 40
     lmh_complement: int = 40
     lmh_k: int = 20
     lmh_m: int = 10
@@ -152,7 +155,7 @@ class Settings:
     lmh_eta: float = 1e4
     lmh_mass_target: float = 0.95
     cycle_weights: str = "adjacency"
-    latent_beta: float = 1.0
+    latent_beta: float = 4.0
     seed: int = 0
 
     def __post_init__(self):
@@ -185,7 +188,7 @@ class Settings:
             "partial_align_samples",
             "cclb_k_init",
             "cclb_step",
-            "roi_iters",
+            "roi_k_init",
             "lmh_k",
             "lmh_complement",
             "lmh_m",

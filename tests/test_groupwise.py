@@ -95,7 +95,7 @@ def refined(collection):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 11, open: on this collection the pairwise maps are near-exact on the "
-                   "ROI (0.0028) and the consistent latent recovery at K = 50 resolves about a ring (roi 0.013)")
+                   "ROI (0.0028) and the consistent refinement does not keep vertex-exact matches")
 def test_roi_stage_beats_the_pairwise_maps_on_the_roi(collection, refined):
     ref = collection.shapes[0]
     roi_0 = refined.roi_mask(0)
