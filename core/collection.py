@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from .groupwise import consistent_stages
+from .groupwise import consistent_stages, trusted_vertices
 from .mesh import MeshError, face_areas
 from .network import (
     Member,
@@ -152,8 +152,14 @@ def refine_collection(
         t = time.perf_counter()
         report(0.9, "consistent refinement")
         embeddings, global_cclb, local_cclb = consistent_stages(members, refined, local, partial, settings,
-                                                                last_stage, roi_share, warnings)
+                                                                last_stage, roi_share, warnings, covered)
         timings["cclb"] = time.perf_counter() - t
+    # partial: the part vertices whose near-exact pairwise image the groupwise stages keep (core.groupwise)
+    trusted = [None] * n
+    if partial and last_stage != "pairwise":
+        for i in range(1, n):
+            if (i, 0) in refined and covered.get(i) is not None:
+                trusted[i] = trusted_vertices(members[i], members[0], refined[(i, 0)], settings.partial_trust_tol)
     report(1.0, "done")
 
     diagnostics = {
@@ -176,6 +182,7 @@ def refine_collection(
         _roi_masks=roi_masks,
         _roi_functions=roi_functions,
         _covered=[None] + [covered.get(i) for i in range(1, n)],
+        _trusted=trusted,
         _embeddings=embeddings,
         _cleans=cleans,
         _paths=paths,
@@ -215,9 +222,6 @@ def _cclb_diagnostics(cclb) -> dict:
         "weights": {f"{i}->{j}": float(w) for (i, j), w in cclb.weights.items()},
         "cycle_costs": {"->".join(map(str, c)): float(v) for c, v in cclb.cycle_costs.items()},
     }
-
-
-__all__ = ["Cancelled", "CollectionResult", "RoiError", "STAGES", "network_edges", "refine_collection"]
 
 
 __all__ = ["Cancelled", "CollectionResult", "RoiError", "STAGES", "network_edges", "refine_collection"]

@@ -10,6 +10,13 @@ functional maps are pulled back by the same vertex maps on the samples that carr
 the block beta Psi_i Z_i (seed Eq. 7), so the ROI's harmonics steer the maps at every scale and the global
 harmonics keep them coherent outside it. The dense vertex maps are recovered afterwards from the final
 embeddings (core.cclb.latent_p2p), one pair at a time, where they are asked for.
+
+Partial collections (issue 11 item 2): the extrinsic pairwise maps of the parts are near-exact, and the
+coarse sizes of the schedule blur them for good (on the demo's partial collection, from k = 20: mean error
+0.0107 vs 0.0054 from k = K), so the refinement runs at the final size only; a part's images of the reference
+are the reference samples it covers; and the part vertices whose pairwise image a smooth deformation of the
+part reproduces (:func:`trusted_vertices`, a data-free confidence) keep it: the part's Neumann eigenbasis
+cannot resolve the reference's functions near its cut, where the latent recovery alone loses up to 2x.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .align import rigid_fit
 from .cclb import CCLB, consistent_latent_basis
 from .maps import fm_from_p2p
 from .network import cclb_edges, reaching
@@ -26,6 +34,8 @@ from .pairwise import zoomout_samples
 from .roi import support
 from .sampling import farthest_point_sampling
 from .settings import Settings
+
+TRUST_FIELD_K = 20  # part eigenfunctions spanning the smooth deformation that tests a pairwise image
 
 
 @dataclass(frozen=True)
@@ -136,23 +146,25 @@ def _sample_map(emb_i: np.ndarray, emb_j: np.ndarray, samples_j: np.ndarray, all
 
 
 def consistent_stages(members, refined, local, partial: bool, settings: Settings, last_stage: str, roi_share: float,
-                      warnings: list) -> tuple[dict, CCLB, CCLB | None]:
+                      warnings: list, covered: dict | None = None) -> tuple[dict, CCLB, CCLB | None]:
     """The groupwise stage (global harmonics) and, with last_stage "roi", the roi stage (global and localized).
 
     members : the refined shapes (core.network.Member, shape 0 the reference); refined : their EdgeMaps;
     local : per shape its LocalHarmonics or None (no ROI on it); roi_share : the ROI's share of the reference's
-    area. Returns ({stage: per shape the (N_i, d) latent embedding its dense vertex maps are read from},
-    the groupwise stage's last CCLB, the roi stage's last localized CCLB or None).
+    area; covered : in a partial collection {i: (N_0,) bool} the reference vertices part i covers (its edge
+    i -> 0 takes images there only). Returns ({stage: per shape the (N_i, d) latent embedding its dense vertex
+    maps are read from}, the groupwise stage's last CCLB, the roi stage's last localized CCLB or None).
     """
     k_final = settings.consistent_k
-    sizes = schedule(min(settings.cclb_k_init, k_final), k_final, settings.cclb_step)
+    # partial: near-exact extrinsic maps, which coarser sizes only blur (module docstring)
+    sizes = schedule(k_final if partial else min(settings.cclb_k_init, k_final), k_final, settings.cclb_step)
     evecs = [m.spectrum.evecs[:, :k_final] / np.sqrt(m.ratio) for m in members]
     evals = [m.spectrum.evals[:k_final] / m.ratio for m in members]
     samples = [_samples(m.vertices, settings) for m in members]
     network = cclb_edges(refined, members, partial)
     start = {(i, j): refined.on((i, j), samples[i]) for i, j in network}
     run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
-                             weights=settings.cycle_weights)
+                             weights=settings.cycle_weights, targets=_targets(network, covered, samples[0]))
     embeddings = {"groupwise": [e @ y for e, y in zip(evecs, run.Y, strict=True)]}
     if last_stage != "roi":
         return embeddings, run.cclb, None
@@ -166,18 +178,47 @@ def consistent_stages(members, refined, local, partial: bool, settings: Settings
     # restart from a coarse size corrects gross errors but blurs fine matches the pairwise maps hold (cats: 55 %
     # of the head's truth rows exact after ZoomOut, 30 % after the groupwise stage), and the ROI needs those
     start = {(i, j): refined.on((i, j), samples_roi[i]) for i, j in network}
-    roi_sizes = schedule(min(settings.roi_k_init, k_final), k_final, settings.cclb_step)
+    roi_sizes = schedule(k_final if partial else min(settings.roi_k_init, k_final), k_final, settings.cclb_step)
     # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
     # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI
     beta = settings.latent_beta * np.sqrt(roi_share)
     roi_run = consistent_zoomout(evecs, evals, samples_roi, start, roi_sizes,
-                                 ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta)
+                                 ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta,
+                                 targets=_targets(network, covered, samples_roi[0]))
     embeddings["roi"] = [
         np.hstack([e[:, :roi_run.k] @ y,
                    beta * (basis.evecs[i] @ roi_run.Z[i] if i in basis.evecs else np.zeros((len(e), basis.m)))])
         for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))
     ]
     return embeddings, run.cclb, roi_run.local_cclb
+
+
+def _targets(network, covered: dict | None, samples_0: np.ndarray) -> dict | None:
+    """{(i, 0): (s_0,) bool} the reference samples each part covers (None: a full collection)."""
+    if not covered:
+        return None
+    return {(i, j): covered[i][samples_0] for i, j in network if j == 0 and covered.get(i) is not None}
+
+
+def trusted_vertices(part, reference, p2p: np.ndarray, tol: float) -> np.ndarray:
+    """(N_part,) bool: the part's vertices whose pairwise image p2p (vertex ids on the reference) a smooth
+    deformation of the part reproduces within ``tol`` mean edge lengths of the reference.
+
+    The deformation is the rigid motion best carrying the part onto its images plus the mass-weighted
+    least-squares displacement spanned by the part's first TRUST_FIELD_K eigenfunctions (as in the extrinsic
+    refinement, core.align.deform_part); it uses the maps only, no descriptor or truth. Where it lands on the
+    image the map is near-exact, and the groupwise stages keep it.
+    """
+    if tol <= 0:
+        return np.zeros(part.n, dtype=bool)
+    X, Y = part.vertices, reference.vertices[p2p]
+    rotation, translation = rigid_fit(X, Y)
+    aligned = X @ rotation.T + translation
+    phi, mass = part.spectrum.evecs[:, :TRUST_FIELD_K], part.spectrum.mass
+    moved = aligned + phi @ (phi.T @ (mass[:, None] * (Y - aligned)))
+    V, F = reference.vertices, reference.faces
+    edge = float(np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2).mean())
+    return np.linalg.norm(moved - Y, axis=1) <= tol * edge
 
 
 def _local_network(local, network) -> list[int]:
@@ -211,4 +252,4 @@ def _samples(vertices: np.ndarray, settings: Settings) -> np.ndarray:
     return np.arange(len(vertices)) if picked is None else np.sort(picked)
 
 
-__all__ = ["ConsistentMaps", "LocalBasis", "consistent_stages", "consistent_zoomout", "schedule"]
+__all__ = ["ConsistentMaps", "LocalBasis", "consistent_stages", "consistent_zoomout", "schedule", "trusted_vertices"]

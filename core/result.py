@@ -51,6 +51,7 @@ class CollectionResult:
     _cleans: list[CleanMesh]
     _paths: dict[tuple[int, int], list[int]] = field(default_factory=dict)
     _last_stage: str = "roi"
+    _trusted: list[np.ndarray | None] = field(default_factory=list)
 
     @property
     def n_shapes(self) -> int:
@@ -94,6 +95,9 @@ class CollectionResult:
         if stage in self._embeddings and a != b:
             emb = self._embeddings[stage]
             faces, bary = point_map_from_embeddings(emb[a], emb[b], clean_j.faces, p2p_ij=p2p)
+            kept = self._trusted_rows(a) if b == 0 else None
+            if kept is not None and kept.any():  # a kept pairwise image is that vertex itself
+                faces[kept], bary[kept] = corner_points(p2p[kept], clean_j.faces)
         else:
             faces, bary = corner_points(p2p, clean_j.faces)
         # clean faces keep the corner order of the user faces they come from
@@ -106,8 +110,19 @@ class CollectionResult:
             return maps[(i, j)]
         if stage in self._embeddings:
             emb = self._embeddings[stage]
-            maps[(i, j)] = latent_p2p(emb[i], emb[j])
-            return maps[(i, j)]
+            covered = self._covered[i] if j == 0 else None
+            if covered is None or not covered.any():
+                maps[(i, j)] = latent_p2p(emb[i], emb[j])
+                return maps[(i, j)]
+            # a part's latent recovery is restricted to the reference vertices it covers, and its trusted
+            # vertices keep their pairwise image (core.groupwise.trusted_vertices)
+            ids = np.flatnonzero(covered)
+            image = ids[latent_p2p(emb[i], emb[j][ids])]
+            trusted = self._trusted_rows(i)
+            if trusted is not None:
+                image[trusted] = self._clean_map(i, j, "pairwise")[trusted]
+            maps[(i, j)] = image
+            return image
         if 0 not in (i, j):
             name_i, name_j = self.names[self._order[i]], self.names[self._order[j]]
             raise ValueError(
@@ -121,6 +136,10 @@ class CollectionResult:
         image = compose(maps, self._paths[(i, j)], len(self._cleans[i].vertices))
         maps[(i, j)] = image
         return image
+
+    def _trusted_rows(self, i: int) -> np.ndarray | None:
+        """(n_i,) bool: the vertices of part i (a position) whose pairwise image the groupwise stages keep."""
+        return self._trusted[i] if i < len(self._trusted) else None
 
     def _check_roi(self, i) -> int:
         p = self._check_shape(i)

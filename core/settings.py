@@ -59,6 +59,13 @@ class Settings:
       partial_iters: its iterations n_ZM (paper: 5).
       partial_k_init: its starting partial size (None: min(20, r / 2)).
       partial_part_eigs: eigenpairs computed on the part (must exceed the estimated rank).
+      partial_trust_tol: in a partial collection, the groupwise and roi stages keep a part vertex's pairwise image
+        where a smooth deformation of the part (rigid motion + its first 20 eigenfunctions, fitted to the pairwise
+        images) lands within this many mean edge lengths of the reference of it (core.groupwise.trusted_vertices;
+        0 turns it off). Those stages also run their consistent refinement at the final size only in a partial
+        collection (the coarse sizes blur the near-exact extrinsic maps: demo partial collection, groupwise mean
+        error 0.0107 from k = 20, 0.0054 from k = K) and take a part's images among the reference vertices it
+        covers.
       partial_containment: in a partial collection two instances are matched directly only when at least
         this share (by area) of the smaller one's coverage of the reference lies in the other's: partial
         matching assumes the part lies inside the full shape, and a pair of scans cut differently breaks
@@ -138,6 +145,7 @@ class Settings:
     partial_k_init: int | None = None
     partial_part_eigs: int = 100
     partial_containment: float = 0.9
+    partial_trust_tol: float = 1.0
     roi_transfer: str = "pointwise"
     cclb_k: int = 0
     cclb_m: int = 0
@@ -197,6 +205,8 @@ class Settings:
                 raise ValueError(f"Settings.{name} must be >= 1, got {getattr(self, name)}")
         if self.partial_geodesic_anchors < 0:
             raise ValueError(f"Settings.partial_geodesic_anchors must be >= 0, got {self.partial_geodesic_anchors}")
+        if not (np.isfinite(self.partial_trust_tol) and self.partial_trust_tol >= 0):
+            raise ValueError(f"Settings.partial_trust_tol must be >= 0, got {self.partial_trust_tol}")
         if not (np.isfinite(self.partial_align_tol) and self.partial_align_tol > 0):
             raise ValueError(f"Settings.partial_align_tol must be > 0, got {self.partial_align_tol}")
         if not self.partial_deform_sizes or min(self.partial_deform_sizes) < 1:
