@@ -58,8 +58,8 @@ class OutputOptions:
     write_reference : write the same outputs on the reference (identity map), so all shapes compare side by side
     stage       : whose vertex maps the outputs follow: "auto" (default: "roi" for full shapes, "pairwise" for
                   partial scans), "roi" (the paper's method), "groupwise" or "pairwise". On partial scans the
-                  extrinsic pairwise maps are at present 2-3 times more accurate on the ROI than the groupwise
-                  stages (README, issue notes), hence the automatic choice.
+                  groupwise stages keep the near-exact extrinsic pairwise maps but do not yet improve on them
+                  (README, issue 11 notes), hence the automatic choice.
     """
 
     roi_group: str = "roifmap_roi"
