@@ -152,7 +152,8 @@ def refine_collection(
         t = time.perf_counter()
         report(0.9, "consistent refinement")
         embeddings, global_cclb, local_cclb = consistent_stages(members, refined, local, partial, settings,
-                                                                last_stage, roi_share, warnings, covered)
+                                                                last_stage, roi_share, warnings, covered,
+                                                                lambda f, m: report(0.9 + 0.1 * f, m))
         timings["cclb"] = time.perf_counter() - t
     # partial: the part vertices whose near-exact pairwise image the groupwise stages keep (core.groupwise)
     trusted = [None] * n

@@ -90,6 +90,7 @@ def consistent_zoomout(
     local: LocalBasis | None = None,
     beta: float = 1.0,
     targets: dict | None = None,
+    progress=None,
 ) -> ConsistentMaps:
     """Multiscale consistent refinement of a network of vertex maps on samples.
 
@@ -99,7 +100,7 @@ def consistent_zoomout(
     sizes. ratio : latent size m = max(1, int(ratio * k)) (pyFM's cclb_ratio). weights : CCLB edge weights.
     local : the roi stage's localized harmonics (None: global only); beta weights their block.
     targets : optional {(i, j): (s_j,) bool}, the samples of j that may be images of the edge (i, j) (the part
-    of j a partial shape i covers).
+    of j a partial shape i covers). progress : optional callable(k) after each size.
     """
     n = len(evecs)
     maps = {e: np.asarray(p, dtype=np.int64) for e, p in maps.items()}
@@ -120,6 +121,8 @@ def consistent_zoomout(
             emb = [np.hstack([e, beta * blocks.get(i, np.zeros((len(e), local.m)))]) for i, e in enumerate(emb)]
         maps = {(i, j): _sample_map(emb[i], emb[j], samples[j], None if targets is None else targets.get((i, j)))
                 for (i, j) in maps}
+        if progress is not None:
+            progress(k)
     return ConsistentMaps(cclb.Y, Z, sizes[-1], list(sizes), maps, cclb, local_cclb)
 
 
@@ -146,7 +149,7 @@ def _sample_map(emb_i: np.ndarray, emb_j: np.ndarray, samples_j: np.ndarray, all
 
 
 def consistent_stages(members, refined, local, partial: bool, settings: Settings, last_stage: str, roi_share: float,
-                      warnings: list, covered: dict | None = None) -> tuple[dict, CCLB, CCLB | None]:
+                      warnings: list, covered: dict | None = None, report=None) -> tuple[dict, CCLB, CCLB | None]:
     """The groupwise stage (global harmonics) and, with last_stage "roi", the roi stage (global and localized).
 
     members : the refined shapes (core.network.Member, shape 0 the reference); refined : their EdgeMaps;
@@ -154,17 +157,30 @@ def consistent_stages(members, refined, local, partial: bool, settings: Settings
     area; covered : in a partial collection {i: (N_0,) bool} the reference vertices part i covers (its edge
     i -> 0 takes images there only). Returns ({stage: per shape the (N_i, d) latent embedding its dense vertex
     maps are read from}, the groupwise stage's last CCLB, the roi stage's last localized CCLB or None).
+    report : optional callable(fraction of this step in [0, 1], message), called after every basis size.
     """
     k_final = settings.consistent_k
     # partial: near-exact extrinsic maps, which coarser sizes only blur (module docstring)
-    sizes = schedule(k_final if partial else min(settings.cclb_k_init, k_final), k_final, settings.cclb_step)
+    sizes = schedule(k_final if partial or not settings.cclb_k_init else min(settings.cclb_k_init, k_final), k_final,
+                     settings.cclb_step)
     evecs = [m.spectrum.evecs[:, :k_final] / np.sqrt(m.ratio) for m in members]
     evals = [m.spectrum.evals[:k_final] / m.ratio for m in members]
     samples = [_samples(m.vertices, settings) for m in members]
     network = cclb_edges(refined, members, partial)
     start = {(i, j): refined.on((i, j), samples[i]) for i, j in network}
+    # the roi stage's sizes follow the groupwise stage's in the progress fraction
+    roi_sizes = schedule(k_final if partial else min(settings.roi_k_init, k_final), k_final, settings.cclb_step)
+    steps = len(sizes) + (len(roi_sizes) if last_stage == "roi" else 0)
+    done = [0]
+
+    def step(k: int, stage: str) -> None:
+        done[0] += 1
+        if report is not None:
+            report(done[0] / steps, f"{stage} stage, basis size {k}")
+
     run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
-                             weights=settings.cycle_weights, targets=_targets(network, covered, samples[0]))
+                             weights=settings.cycle_weights, targets=_targets(network, covered, samples[0]),
+                             progress=lambda k: step(k, "groupwise"))
     embeddings = {"groupwise": [e @ y for e, y in zip(evecs, run.Y, strict=True)]}
     if last_stage != "roi":
         return embeddings, run.cclb, None
@@ -178,13 +194,12 @@ def consistent_stages(members, refined, local, partial: bool, settings: Settings
     # restart from a coarse size corrects gross errors but blurs fine matches the pairwise maps hold (cats: 55 %
     # of the head's truth rows exact after ZoomOut, 30 % after the groupwise stage), and the ROI needs those
     start = {(i, j): refined.on((i, j), samples_roi[i]) for i, j in network}
-    roi_sizes = schedule(k_final if partial else min(settings.roi_k_init, k_final), k_final, settings.cclb_step)
     # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
     # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI
     beta = settings.latent_beta * np.sqrt(roi_share)
     roi_run = consistent_zoomout(evecs, evals, samples_roi, start, roi_sizes,
                                  ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta,
-                                 targets=_targets(network, covered, samples_roi[0]))
+                                 targets=_targets(network, covered, samples_roi[0]), progress=lambda k: step(k, "roi"))
     embeddings["roi"] = [
         np.hstack([e[:, :roi_run.k] @ y,
                    beta * (basis.evecs[i] @ roi_run.Z[i] if i in basis.evecs else np.zeros((len(e), basis.m)))])

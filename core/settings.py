@@ -75,14 +75,15 @@ class Settings:
         reference ROI is carried to each shape before the localized harmonics are built on it.
       cclb_k, cclb_m, cclb_k_init, cclb_step, cclb_ratio: the groupwise and roi stages are a multiscale
         consistent refinement (Consistent ZoomOut; core.groupwise): from the pairwise maps, at basis sizes
-        cclb_k_init, + cclb_step, ..., K = cclb_k it alternates functional maps on the samples, a consistent
-        latent basis of M = cclb_ratio * k vectors and vertex maps from the latent embeddings. cclb_k = 0
-        (default) takes the pairwise stage's resolution, zoomout_k_final: below it the groupwise maps resolve
-        fewer frequencies than the maps they start from (the seed paper's single CCLB at K 40 / M 30 lost to
-        ZoomOut at 100 on every collection measured). cclb_m = 0 (default) is M = int(cclb_ratio * K) at every
-        size; a given cclb_m sets the ratio to cclb_m / K. Cactus, 5 shapes: ROI error 0.0130 (pairwise) ->
-        0.0091 (groupwise) -> 0.0078 (roi); a start at 60 instead of 20 keeps less of it (0.0084 on cats' all
-        vertices vs 0.0271 from 20), a step of 10 loses 5-10 %.
+        k_init, + cclb_step, ..., K = cclb_k it alternates functional maps on the samples, a consistent latent
+        basis of M = cclb_ratio * k vectors and vertex maps from the latent embeddings. cclb_k = 0 (default)
+        takes the pairwise stage's resolution, zoomout_k_final: below it the latent maps resolve fewer
+        frequencies than the maps they start from (the seed paper's single CCLB at K 40 / M 30 lost to ZoomOut
+        at 100 on every collection measured). cclb_m = 0 (default) is M = int(cclb_ratio * K) at every size; a
+        given cclb_m sets the ratio to cclb_m / K. cclb_k_init is the groupwise stage's first size, 0 (default)
+        the final one (one consistent pass): a restart from a coarse size corrects gross errors (cats, 10
+        shapes, all vertices: 0.0395 pairwise -> 0.0318 from 20) but blurs near-exact matches (camel 2-cycle
+        error 0.764 in one pass, 0.907 from 20; cats' ROI 0.0080 -> 0.0106).
       roi_samples: farthest-point samples of each shape's ROI (the support of its localized harmonics) added
         to the samples in the roi stage, which pulls the localized maps back there.
       roi_k_init: first basis size of the roi stage, which runs the same refinement from the pairwise maps with
@@ -149,7 +150,7 @@ class Settings:
     roi_transfer: str = "pointwise"
     cclb_k: int = 0
     cclb_m: int = 0
-    cclb_k_init: int = 20
+    cclb_k_init: int = 0
     cclb_step: int = 5
     cclb_ratio: float = 0.9
     roi_samples: int = 500
@@ -194,7 +195,6 @@ class Settings:
             "partial_iters",
             "partial_part_eigs",
             "partial_align_samples",
-            "cclb_k_init",
             "cclb_step",
             "roi_k_init",
             "lmh_k",
@@ -222,9 +222,9 @@ class Settings:
                 f"({self.zoomout_k_final}): least squares on fewer samples than basis functions is underdetermined; "
                 f"got {self.zoomout_samples}"
             )
-        if self.cclb_k < 0 or self.cclb_m < 0 or self.roi_samples < 0:
-            raise ValueError(f"Settings: cclb_k, cclb_m and roi_samples must be >= 0 (0: automatic / none), got "
-                             f"{self.cclb_k}, {self.cclb_m}, {self.roi_samples}")
+        if min(self.cclb_k, self.cclb_m, self.cclb_k_init, self.roi_samples) < 0:
+            raise ValueError(f"Settings: cclb_k, cclb_m, cclb_k_init and roi_samples must be >= 0 (0: automatic / "
+                             f"none), got {self.cclb_k}, {self.cclb_m}, {self.cclb_k_init}, {self.roi_samples}")
         if self.cclb_m > self.consistent_k or self.lmh_m > self.lmh_k:
             raise ValueError(
                 f"Settings: latent sizes cannot exceed their bases (cclb_m {self.cclb_m} <= cclb_k "
