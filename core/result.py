@@ -20,13 +20,15 @@ class CollectionResult:
     """Vertex maps of every stage, the ROI on every shape and diagnostics.
 
     vertex_map(i, j, stage) -> (N_i,) int64 vertex ids on shape j. Stages: "initial" (the automatic or the
-    user's initial maps), "pairwise" (ZoomOut or Bidirectional Partial ZoomOut of each edge), "groupwise"
-    (CCLB on the global harmonics only, Huang et al. 2019) and "roi" (global and localized: the paper's
-    method). "initial" and "pairwise" answer the network's edges and every pair with the reference on one
+    user's initial maps), "pairwise" (ZoomOut, or for partial pairs the extrinsic refinement or Bidirectional
+    Partial ZoomOut, of each edge), "groupwise" (the consistent refinement of core.groupwise on the global
+    harmonics) and "roi" (global and localized harmonics: the paper's method). "initial" and "pairwise"
+    answer the network's edges and every pair with the reference on one
     side (composed along the network's shortest path where no edge joins them); "groupwise" and "roi"
     answer every pair. Each vertex map is computed when first asked for (one nearest-neighbour search
     over both shapes) and kept. A result of refine_collection(..., last_stage=s) answers the stages up
     to s.
+    point_map(i, j, stage) -> (face ids (N_i,), barycentric (N_i, 3)): the same maps to points on triangles.
     roi_mask(i) (N_i,) bool: the ROI on shape i that its localized harmonics were built on.
     roi_function(i) (N_i,) float in [0, 1]: the functional (low-pass) transfer of the reference's ROI.
     covered(i) (N_0,) bool or None: in a partial collection, the reference vertices with a counterpart on
