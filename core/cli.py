@@ -2,26 +2,33 @@
 
 Reads OFF/PLY/OBJ meshes (with trimesh, an optional dependency of this command only; vertex order is kept),
 the ROI as face indices or a per-vertex 0/1 mask on the reference, optional initial vertex maps, runs
-core.refine_collection and writes ``maps.npz`` (every stage's vertex maps on the network's edges and
-between the reference and every shape, the ROI masks and functions) and ``summary.json`` (inputs,
-parameters, library versions, diagnostics). Vertex ids in all files are 0-based.
+core.refine_collection and writes ``maps.npz`` (by default every stage's vertex maps on the network's edges
+and between the reference and every shape, the ROI masks and functions; ``--stages`` and ``--pairs`` choose)
+and ``summary.json`` (inputs, parameters, library versions, diagnostics). Vertex ids in all files are 0-based.
+With ``--dask ADDRESS`` the per-shape, per-edge and per-map tasks run on a Dask cluster (core.dask_runner);
+the maps are the same.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import platform
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
 from .collection import STAGES, Cancelled, refine_collection
+from .executor import InProcess, Task
 from .settings import Settings
+
+PAIRS = ("network", "reference", "all")
 
 
 class CliError(ValueError):
@@ -124,6 +131,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
                         help="override a core.Settings parameter, e.g. --set cclb_m=20")
+    parser.add_argument("--stages", default=",".join(STAGES), metavar="S[,S...]",
+                        help=f"the stages whose maps maps.npz holds, among {','.join(STAGES)} (default: all)")
+    parser.add_argument("--pairs", choices=PAIRS, default="network",
+                        help="the pairs whose maps maps.npz holds: the network's edges and the pairs with the "
+                        "reference (network, default), the pairs with the reference only (reference), or every "
+                        "ordered pair (all; the initial and pairwise stages answer only the first two kinds)")
+    parser.add_argument("--dask", metavar="ADDRESS",
+                        help="run the per-shape, per-edge and per-map tasks on a Dask cluster: a scheduler address "
+                        "(tcp://host:8786) or local:N for N local worker processes (needs dask[distributed])")
     parser.add_argument("--out", type=Path, default=Path("roifmap_out"), help="output folder (created)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     return parser
@@ -132,14 +148,50 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> dict:
     """Run the command described by parsed arguments; returns the summary written to summary.json."""
     settings = parse_settings(args.settings)
+    stages = parse_stages(args.stages)
+    if args.dask is None:
+        return _run(args, settings, stages, InProcess(), None)
+    try:
+        from distributed import get_task_stream
+
+        from .dask_runner import DaskRunner, connect, task_placements
+    except ImportError as exc:
+        raise CliError("--dask needs Dask: pip install 'dask[distributed]'") from exc
+    client, cluster = connect(args.dask)
+    try:
+        with get_task_stream(client) as stream:
+            summary = _run(args, settings, stages, DaskRunner(client), client)
+        summary["dask"] = {"address": args.dask, "workers": sorted(client.scheduler_info()["workers"]),
+                           "tasks": task_placements(stream.data)}
+        _write_summary(args.out, summary)
+        return summary
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def parse_stages(text: str) -> list[str]:
+    stages = [s.strip() for s in text.split(",") if s.strip()]
+    unknown = [s for s in stages if s not in STAGES]
+    if unknown or not stages:
+        raise CliError(f"--stages {text!r}: expected a comma-separated list among {', '.join(STAGES)}")
+    return [s for s in STAGES if s in stages]
+
+
+def _run(args, settings: Settings, stages: list[str], runner, client) -> dict:
     paths = [args.reference, *args.instances]
-    shapes = [read_mesh(p) for p in paths]
     names = [p.stem for p in paths]
+    # each mesh is read where its first task runs (a worker of the cluster, or here)
+    meshes = runner.run([Task(read_mesh, (p,), f"mesh-{i}", f"reading {p.name}") for i, p in enumerate(paths)])
+    (reference,) = runner.fetch(meshes[:1])
+    vertex_counts = runner.fetch(runner.run([Task(_vertex_count, (m,), f"count-{i}", f"size of {names[i]}")
+                                             for i, m in enumerate(meshes)]))
     if args.roi_faces is not None:
         roi_faces = read_ids(args.roi_faces, "ROI face ids")
     else:
         mask = read_ids(args.roi_mask, "the ROI mask")
-        roi_faces = roi_faces_from_mask(mask, len(shapes[0][0]), shapes[0][1], args.roi_mask)
+        roi_faces = roi_faces_from_mask(mask, len(reference[0]), reference[1], args.roi_mask)
     initial = None
     if args.initial_map:
         initial = {}
@@ -155,34 +207,68 @@ def run(args: argparse.Namespace) -> dict:
             print(f"[{100 * fraction:5.1f}%] {message}", file=sys.stderr, flush=True)
 
     start = time.perf_counter()
-    result = refine_collection(shapes, roi_faces, partial=args.partial, initial_maps=initial, settings=settings,
-                               progress=progress, names=names)
-    elapsed = time.perf_counter() - start
+    result = refine_collection(meshes, roi_faces, partial=args.partial, initial_maps=initial,
+                               settings=settings, progress=progress, names=names, runner=runner)
+    requests = [(i, j, stage) for stage in stages for i, j in output_pairs(result, args.pairs)
+                if stage in ("groupwise", "roi") or args.pairs != "all" or (i, j) in result.edges or 0 in (i, j)]
 
-    n = len(shapes)
-    pairs = sorted(set(result.edges) | {(i, 0) for i in range(1, n)} | {(0, i) for i in range(1, n)})
-    arrays = {f"{stage}_{i}_{j}": result.vertex_map(i, j, stage) for stage in STAGES for i, j in pairs}
-    for i in range(n):
-        arrays[f"roi_mask_{i}"] = result.roi_mask(i)
-        arrays[f"roi_function_{i}"] = result.roi_function(i)
+    def recovered(done, total, label):
+        if not args.quiet:
+            print(f"[maps {done}/{total}] {label}", file=sys.stderr, flush=True)
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    items = ((f"{stage}_{i}_{j}", p2p) for (i, j, stage), p2p in result.vertex_maps(requests, runner, recovered))
+    refined = [i for i in range(len(paths)) if i not in result.failed]
+    extra = []
+    for i in refined:
+        extra += [(f"roi_mask_{i}", result.roi_mask(i)), (f"roi_function_{i}", result.roi_function(i))]
         covered = result.covered(i)
         if covered is not None:
-            arrays[f"covered_{i}"] = covered
-    args.out.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(args.out / "maps.npz", **arrays)
+            extra.append((f"covered_{i}", covered))
+    write_npz(args.out / "maps.npz", itertools.chain(items, extra))
+    elapsed = time.perf_counter() - start
     summary = {
-        "inputs": {"shapes": [str(p) for p in paths], "vertices": [len(v) for v, _ in shapes],
+        "inputs": {"shapes": [str(p) for p in paths], "vertices": vertex_counts,
                    "roi_faces": int(len(roi_faces)), "partial": args.partial,
                    "initial_maps": sorted(f"{i}->{j}" for i, j in (initial or {}))},
         "outputs": {"maps.npz": "keys <stage>_<i>_<j> (vertex map i -> j, (N_i,) ids on j), roi_mask_<i>, "
                                 "roi_function_<i>, covered_<i> (partial: reference vertices covered by i)",
-                    "pairs": [f"{i}->{j}" for i, j in pairs], "stages": list(STAGES)},
+                    "pairs": sorted({f"{i}->{j}" for i, j, _ in requests}), "stages": stages},
         "seconds": elapsed,
         "versions": _versions(),
         "diagnostics": result.diagnostics,
     }
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1, default=_json_default))
+    _write_summary(args.out, summary)
     return summary
+
+
+def output_pairs(result, which: str) -> list[tuple[int, int]]:
+    """The (i, j) pairs of refined shapes whose maps are written (``--pairs``)."""
+    n, failed = result.n_shapes, result.failed
+    shapes = [i for i in range(n) if i not in failed]
+    with_reference = {(i, 0) for i in shapes[1:]} | {(0, i) for i in shapes[1:]}
+    if which == "reference":
+        return sorted(with_reference)
+    if which == "all":
+        return [(i, j) for i in shapes for j in shapes if i != j]
+    return sorted(set(result.edges) | with_reference)
+
+
+def write_npz(path: Path, items) -> None:
+    """An .npz file (np.load reads it) written one (name, array) item at a time, so that only one dense map
+    is held at once."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as archive:
+        for name, array in items:
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as file:
+                np.lib.format.write_array(file, np.asanyarray(array), allow_pickle=False)
+
+
+def _vertex_count(mesh) -> int:
+    return len(mesh[0])
+
+
+def _write_summary(out: Path, summary: dict) -> None:
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=_json_default))
 
 
 def _json_default(value):

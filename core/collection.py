@@ -14,7 +14,9 @@ import time
 
 import numpy as np
 
+from .executor import Failure, InProcess, Task
 from .groupwise import consistent_stages, trusted_vertices
+from .lmh import LocalHarmonics
 from .mesh import MeshError, face_areas
 from .network import (
     Member,
@@ -48,6 +50,7 @@ def refine_collection(
     progress=None,
     names=None,
     last_stage: str = "roi",
+    runner=None,
 ) -> CollectionResult:
     """Refine dense correspondences across a collection, most accurately on the reference's ROI.
 
@@ -60,6 +63,9 @@ def refine_collection(
     names : optional list of shape names for messages (default "shape 0 (reference)", "shape 1", ...).
     last_stage : "roi" (everything), "groupwise" (stop after the global CCLB: no ROI transfer, no localized
       harmonics) or "pairwise" (stop after the pairwise maps).
+    runner : where the per-shape and per-edge tasks run (core.executor): this process by default, a Dask
+      cluster with core.dask_runner.DaskRunner; the results are the same. Each item of ``shapes`` may then
+      also be a handle of that runner (e.g. a future of a task that reads the mesh on a worker).
     Returns a CollectionResult.
     """
     settings = settings or Settings()
@@ -75,34 +81,39 @@ def refine_collection(
     warnings: list[str] = []
 
     t = time.perf_counter()
+    runner = runner or InProcess()
+    handles = [runner.share(shape, f"mesh-{i}") for i, shape in enumerate(shapes)]
+    tasks = [Task(prepare_task, (handles[i], names[i], settings, _eigs(settings, partial and i > 0)), f"shape-{i}",
+                  f"spectrum of {names[i]}") for i in range(n)]
+    prepared_handles = runner.run(tasks, lambda count, total, label: report(0.15 * count / total, label))
     prepared, failed = {}, {}
-    for i, shape in enumerate(shapes):
-        report(0.15 * i / n, f"spectrum of {names[i]}")
-        n_eigs = settings.partial_part_eigs if partial and i > 0 else settings.n_eigs
-        try:
-            prepared[i] = prepare_shape(shape, names[i], settings, max(n_eigs, settings.n_eigs))
-        except MeshError as exc:
+    for i, value in enumerate(runner.fetch(prepared_handles)):
+        if isinstance(value, Failure):
             if i == 0:
-                raise  # without the reference there is nothing to refine
-            failed[i] = str(exc)
+                raise MeshError(value.reason)  # without the reference there is nothing to refine
+            failed[i] = value.reason
             continue
-        warnings.extend(prepared[i][0].notes)
+        prepared[i] = value
+        warnings.extend(value[0].notes)
     area_0 = prepared[0][1].scale ** 2
     members = {
         i: Member(names[i], c.vertices, c.faces, c.report, spec, (spec.scale**2 / area_0) if partial else 1.0)
         for i, (c, spec) in prepared.items()
     }
     cleans = {i: c for i, (c, _) in prepared.items()}
+    prepared_handles = {i: prepared_handles[i] for i in prepared}
     roi_0 = reference_roi(roi_faces, members[0], cleans[0])
     timings["spectra"] = time.perf_counter() - t
 
     t = time.perf_counter()
     if initial_maps is None:
         edges = [(i, j) for i, j in network_edges(n) if i in members and j in members]
-        initial, refined, covered = match_network(members, edges, partial, settings, report, warnings)
+        initial, refined, covered = match_network(members, prepared_handles, edges, partial, settings, runner, report,
+                                                  warnings)
     else:
         initial = check_initial_maps(initial_maps, members, cleans, n, failed, warnings)
-        refined, covered = refine_given(initial, members, partial, settings, report, warnings)
+        refined, covered = refine_given(initial, members, prepared_handles, partial, settings, runner, report,
+                                        warnings)
     timings["pairwise"] = time.perf_counter() - t
     for i in sorted(set(members) - reaching(list(refined), 0)):
         failed[i] = "no successful vertex map joins it to the reference (see the warnings)"
@@ -128,12 +139,14 @@ def refine_collection(
         timings["roi_transfer"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        for i, member in enumerate(members):
-            report(0.78 + 0.1 * i / n, f"localized harmonics on {names_in[i]}")
-            k_global = band_size(member, members[0], settings.lmh_complement)
-            harmonics, info = shape_local_harmonics(member, roi_masks[i], settings, k_global)
+        tasks = [Task(lmh_task, (prepared_handles[order[i]], names_in[i], roi_masks[i], settings,
+                                 band_size(member, members[0], settings.lmh_complement)), f"lmh-{order[i]}",
+                      f"localized harmonics on {names_in[i]}") for i, member in enumerate(members)]
+        lmh_handles = runner.run(tasks, lambda count, total, label: report(0.78 + 0.1 * count / total, label))
+        for i, (harmonics, info) in enumerate(runner.fetch(lmh_handles)):
             warnings.extend(info.pop("warnings"))
             local.append(harmonics)
+            member = members[i]
             info["roi_area"] = float(face_areas(member.vertices, member.faces)[faces_inside(member.faces,
                                                                                               roi_masks[i])].sum())
             info["roi_vertices"] = int(roi_masks[i].sum())
@@ -189,6 +202,26 @@ def refine_collection(
         _paths=paths,
         _last_stage=last_stage,
     )
+
+
+def prepare_task(shape, name: str, settings: Settings, n_eigs: int):
+    """(CleanMesh, Spectrum) of one input shape, or Failure when it is not a usable mesh (MeshError)."""
+    try:
+        return prepare_shape(shape, name, settings, n_eigs)
+    except MeshError as exc:
+        return Failure(str(exc))
+
+
+def lmh_task(prepared, name: str, roi: np.ndarray, settings: Settings, k_global: int) -> tuple[LocalHarmonics | None,
+                                                                                                  dict]:
+    """core.roi.shape_local_harmonics of one prepared shape (its ratio plays no part there)."""
+    clean, spec = prepared
+    return shape_local_harmonics(Member(name, clean.vertices, clean.faces, clean.report, spec, 1.0), roi, settings,
+                                 k_global)
+
+
+def _eigs(settings: Settings, part: bool) -> int:
+    return max(settings.partial_part_eigs if part else settings.n_eigs, settings.n_eigs)
 
 
 class _Progress:

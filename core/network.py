@@ -15,10 +15,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .executor import Failure, Task
 from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import MeshReport, p2p_from_user
-from .pairwise import PreparedShape, match_pair, match_prepared, prepare_full_shape, zoomout_samples
+from .pairwise import PairMaps, PreparedShape, match_pair, match_prepared, prepare_full_shape, zoomout_samples
 from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings
+from .settings import Settings
 from .spectra import Spectrum
 from .zoomout import zoomout
 
@@ -132,55 +134,91 @@ def network_edges(n: int) -> list[tuple[int, int]]:
     return sorted(star + chain)
 
 
-def match_network(members, edges, partial, settings, report, warnings):
+def match_network(members, prepared, edges, partial, settings, runner, report, warnings):
     """Initial and refined vertex maps on every edge with match_pair's chain, one fit per unordered pair.
 
-    Full shapes are prepared once (descriptors and the fit's operators) and matched pair by pair. In a
-    partial collection the reference is the full shape of its pairs; of two instances the paper takes S_i
-    as full and S_{i+1} as the part, we take the one of smaller area as the part (FSPM assumes the part is
-    contained in the full shape, and a later scan can cover more); two instances whose coverages of the
-    reference are not nested (Settings.partial_containment) are not matched directly.
+    prepared : {i: handle of shape i's (CleanMesh, Spectrum)} on ``runner`` (core.executor), which runs one
+    task per pair, the reference's pairs first. Full shapes are prepared once (descriptors and the fit's
+    operators, one task per shape) and matched pair by pair; an instance pair's fit starts from the maps
+    composed through the reference. In a partial collection the reference is the full shape of its pairs; of
+    two instances the paper takes S_i as full and S_{i+1} as the part, we take the one of smaller area as the
+    part (FSPM assumes the part is contained in the full shape, and a later scan can cover more); two
+    instances whose coverages of the reference are not nested (Settings.partial_containment) are not matched
+    directly.
     """
-    pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})  # the reference's pairs first
+    pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})
     initial, refined, covered = {}, EdgeMaps(), {}
-    ready: dict[int, PreparedShape] = {}
+    ready = {}
+    if not partial:
+        used = sorted({x for pair in pairs for x in pair})
+        tasks = [Task(_full_shape_task, (prepared[x], settings), f"ready-{x}", f"descriptors of {members[x].name}")
+                 for x in used]
+        ready = dict(zip(used, runner.run(tasks), strict=True))
     fm_to_ref: dict[int, np.ndarray] = {}  # fitted fm_x0 of the reference's pairs
-    for count, (i, j) in enumerate(pairs):
-        report(0.15 + 0.6 * count / len(pairs), f"pairwise maps {members[j].name} <-> {members[i].name}")
-        a, b = part_and_full(members, i, j) if partial else (j, i)
-        if partial and a in covered and b in covered:
-            mass_0 = members[0].spectrum.mass
-            inside = float(mass_0[covered[a] & covered[b]].sum() / mass_0[covered[a]].sum())
-            if inside < settings.partial_containment:
-                warnings.append(f"{members[a].name} <-> {members[b].name} not matched directly: only "
-                                f"{100 * inside:.0f} % of {members[a].name} lies on {members[b].name} (partial "
-                                "matching needs the part inside the other shape); they are joined through the "
-                                "reference")
-                continue
-        try:
+    done = [0]
+
+    def progress(count, total, label):
+        report(0.15 + 0.6 * (done[0] + count) / len(pairs), label)
+
+    # two waves: an instance pair needs its shapes' pairs with the reference (the fit's start, the coverages)
+    for wave in ([p for p in pairs if p[0] == 0], [p for p in pairs if p[0] != 0]):
+        tasks, keys = [], []
+        for i, j in wave:
+            a, b = part_and_full(members, i, j) if partial else (j, i)
+            label = f"pairwise maps {members[b].name} <-> {members[a].name}"
             if partial:
-                # the clean meshes: cleaning them again is the identity, so the maps stay on clean vertices
-                pm = match_pair((members[a].vertices, members[a].faces), (members[b].vertices, members[b].faces),
-                                settings=settings, partial=True, names=(members[a].name, members[b].name))
+                if a in covered and b in covered:
+                    mass_0 = members[0].spectrum.mass
+                    inside = float(mass_0[covered[a] & covered[b]].sum() / mass_0[covered[a]].sum())
+                    if inside < settings.partial_containment:
+                        warnings.append(f"{members[a].name} <-> {members[b].name} not matched directly: only "
+                                        f"{100 * inside:.0f} % of {members[a].name} lies on {members[b].name} "
+                                        "(partial matching needs the part inside the other shape); they are joined "
+                                        "through the reference")
+                        continue
+                args = (prepared[a], prepared[b], settings, (members[a].name, members[b].name))
+                tasks.append(Task(_partial_pair_task, args, f"edge-{a}-{b}", label))
             else:
-                for x in (a, b):
-                    if x not in ready:
-                        m = members[x]
-                        ready[x] = prepare_full_shape(m.vertices, m.faces, m.report, m.spectrum, settings)
                 # a -> 0 -> b, with fm_0b ~ fm_b0^T (near-isometric): the fit of an instance pair starts there
                 start = fm_to_ref[b].T @ fm_to_ref[a] if a in fm_to_ref and b in fm_to_ref else None
-                pm = match_prepared(ready[a], ready[b], settings, fm_start=start)
-                if b == 0:
+                tasks.append(Task(_full_pair_task, (ready[a], ready[b], settings, start), f"edge-{a}-{b}", label))
+            keys.append((a, b))
+        for (a, b), pm in zip(keys, runner.fetch(runner.run(tasks, progress)), strict=True):
+            if isinstance(pm, Failure):
+                warnings.append(f"matching {members[a].name} <-> {members[b].name} failed: {pm.reason}")
+                continue
+            warnings.extend(w for w in pm.warnings if w not in warnings)
+            if b == 0:
+                if partial:
+                    covered[a] = pm.covered_b
+                else:
                     fm_to_ref[a] = pm.fm_ab
-        except MATCH_ERRORS as exc:
-            warnings.append(f"matching {members[a].name} <-> {members[b].name} failed: {exc}")
-            continue
-        warnings.extend(w for w in pm.warnings if w not in warnings)
-        if partial and b == 0:
-            covered[a] = pm.covered_b
-        initial[(a, b)], initial[(b, a)] = pm.initial_ab, pm.initial_ba
-        refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
+            initial[(a, b)], initial[(b, a)] = pm.initial_ab, pm.initial_ba
+            refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
+        done[0] += len(wave)
     return initial, refined, covered
+
+
+def _full_shape_task(prepared, settings: Settings) -> PreparedShape:
+    clean, spec = prepared
+    return prepare_full_shape(clean.vertices, clean.faces, clean.report, spec, settings)
+
+
+def _full_pair_task(a: PreparedShape, b: PreparedShape, settings: Settings, start) -> PairMaps | Failure:
+    try:
+        return match_prepared(a, b, settings, fm_start=start)
+    except MATCH_ERRORS as exc:
+        return Failure(str(exc))
+
+
+def _partial_pair_task(part, full, settings: Settings, names) -> PairMaps | Failure:
+    # the clean meshes: cleaning them again is the identity, so the maps stay on clean vertices
+    (clean_a, _), (clean_b, _) = part, full
+    try:
+        return match_pair((clean_a.vertices, clean_a.faces), (clean_b.vertices, clean_b.faces), settings=settings,
+                          partial=True, names=names)
+    except MATCH_ERRORS as exc:
+        return Failure(str(exc))
 
 
 def check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> dict[tuple[int, int], np.ndarray]:
@@ -216,32 +254,32 @@ def check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> di
     return out
 
 
-def refine_given(initial, members, partial, settings, report, warnings):
-    """Pairwise refinement of the user's maps: ZoomOut per edge (full shapes); per partial pair (the smaller
-    shape is the part; a missing direction is the inversion) the extrinsic refinement or Bidirectional
-    Partial ZoomOut (Settings.partial_refine)."""
+def refine_given(initial, members, prepared, partial, settings, runner, report, warnings):
+    """Pairwise refinement of the user's maps, one task per edge on ``runner`` (prepared: {i: handle of shape
+    i's (CleanMesh, Spectrum)}): ZoomOut per edge (full shapes); per partial pair (the smaller shape is the
+    part; a missing direction is the inversion) the extrinsic refinement or Bidirectional Partial ZoomOut
+    (Settings.partial_refine)."""
     refined, covered = EdgeMaps(), {}
+
+    def progress(count, total, label):
+        report(0.15 + 0.6 * count / total, label)
+
     if not partial:
-        k0, k_final = settings.zoomout_k_init, settings.zoomout_k_final
         samples = {i: zoomout_samples(m.vertices, settings) for i, m in members.items()}
-        for count, (i, j) in enumerate(sorted(initial)):
-            report(0.15 + 0.6 * count / len(initial), f"ZoomOut {members[i].name} -> {members[j].name}")
-            spec_i, spec_j = members[i].spectrum, members[j].spectrum
-            fm_ji = fm_from_p2p(initial[(i, j)], spec_j.evecs[:, :k0], spec_i.evecs[:, :k0], spec_i.mass)
-            # zoomout runs dense unless both shapes are subsampled
-            fm_ji, p2p_ij = zoomout(fm_ji, spec_j.evecs, spec_i.evecs, spec_i.mass, k_final=k_final,
-                                    step=settings.zoomout_step, samples_1=samples[j], samples_2=samples[i],
-                                    dense=False)
+        edges = sorted(initial)
+        tasks = [Task(_zoomout_task, (initial[(i, j)], prepared[i], prepared[j], samples[i], samples[j], settings),
+                      f"edge-{i}-{j}", f"ZoomOut {members[i].name} -> {members[j].name}") for i, j in edges]
+        for (i, j), (fm_ji, p2p_ij) in zip(edges, runner.fetch(runner.run(tasks, progress)), strict=True):
             if samples[i] is None or samples[j] is None:
                 refined[(i, j)] = p2p_ij
             else:
-                refined.add_sampled((i, j), fm_ji, spec_j.evecs[:, :k_final], spec_i.evecs[:, :k_final], samples[i],
-                                    p2p_ij)
+                k = settings.zoomout_k_final
+                refined.add_sampled((i, j), fm_ji, members[j].spectrum.evecs[:, :k], members[i].spectrum.evecs[:, :k],
+                                    samples[i], p2p_ij)
         return refined, covered
-    pairs = sorted({(min(i, j), max(i, j)) for i, j in initial})
-    for count, (a, b) in enumerate(pairs):
-        m, f = part_and_full(members, a, b)
-        report(0.15 + 0.6 * count / len(pairs), f"partial refinement {members[m].name} <-> {members[f].name}")
+    pairs = [part_and_full(members, a, b) for a, b in sorted({(min(i, j), max(i, j)) for i, j in initial})]
+    tasks = []
+    for m, f in pairs:
         p2p_mf = initial.get((m, f))
         p2p_fm = initial.get((f, m))
         # a missing direction starts from the inversion (paper §3.1), recorded as that edge's initial map
@@ -251,23 +289,42 @@ def refine_given(initial, members, partial, settings, report, warnings):
         if p2p_fm is None:
             p2p_fm = initial[(f, m)] = invert_p2p(p2p_mf, members[f].n, fill=settings.inversion_fill,
                                                   vertices_i=members[f].vertices, seed=settings.seed)[0]
-        part, full = members[m], members[f]
-        try:
-            if settings.partial_refine == "extrinsic":
-                # the user's part -> full matches (given or inverted) seed the rigid alignment
-                result = extrinsic_with_settings([p2p_mf], (part.vertices, part.faces), (full.vertices, full.faces),
-                                                 part.spectrum, full.spectrum, settings)
-            else:
-                result = bidirectional_partial_zoomout(p2p_mf, p2p_fm, part.spectrum, full.spectrum,
-                                                       k_full=settings.partial_k_full, n_iter=settings.partial_iters,
-                                                       k_init=settings.partial_k_init)
-        except MATCH_ERRORS as exc:
-            warnings.append(f"refining {members[m].name} <-> {members[f].name} failed: {exc}")
+        tasks.append(Task(_partial_refine_task, (prepared[m], prepared[f], p2p_mf, p2p_fm, settings), f"edge-{m}-{f}",
+                          f"partial refinement {members[m].name} <-> {members[f].name}"))
+    for (m, f), result in zip(pairs, runner.fetch(runner.run(tasks, progress)), strict=True):
+        if isinstance(result, Failure):
+            warnings.append(f"refining {members[m].name} <-> {members[f].name} failed: {result.reason}")
             continue
-        refined[(m, f)], refined[(f, m)] = result.p2p_mn, result.p2p_nm
+        refined[(m, f)], refined[(f, m)] = result
         if f == 0:
-            covered[m] = covered_vertices(result.p2p_mn, members[0].vertices, members[0].faces)
+            covered[m] = covered_vertices(result[0], members[0].vertices, members[0].faces)
     return refined, covered
+
+
+def _zoomout_task(p2p_ij, prepared_i, prepared_j, samples_i, samples_j, settings: Settings):
+    """(fm_ji, p2p_ij): ZoomOut of the user's map i -> j (on samples where both shapes have them)."""
+    spec_i, spec_j = prepared_i[1], prepared_j[1]
+    k0 = settings.zoomout_k_init
+    fm_ji = fm_from_p2p(p2p_ij, spec_j.evecs[:, :k0], spec_i.evecs[:, :k0], spec_i.mass)
+    # zoomout runs dense unless both shapes are subsampled
+    return zoomout(fm_ji, spec_j.evecs, spec_i.evecs, spec_i.mass, k_final=settings.zoomout_k_final,
+                   step=settings.zoomout_step, samples_1=samples_j, samples_2=samples_i, dense=False)
+
+
+def _partial_refine_task(prepared_m, prepared_f, p2p_mf, p2p_fm, settings: Settings):
+    """(p2p part -> full, p2p full -> part) refined from the user's maps, or Failure."""
+    (part, spec_m), (full, spec_f) = prepared_m, prepared_f
+    try:
+        if settings.partial_refine == "extrinsic":
+            # the user's part -> full matches (given or inverted) seed the rigid alignment
+            result = extrinsic_with_settings([p2p_mf], (part.vertices, part.faces), (full.vertices, full.faces),
+                                             spec_m, spec_f, settings)
+        else:
+            result = bidirectional_partial_zoomout(p2p_mf, p2p_fm, spec_m, spec_f, k_full=settings.partial_k_full,
+                                                   n_iter=settings.partial_iters, k_init=settings.partial_k_init)
+    except MATCH_ERRORS as exc:
+        return Failure(str(exc))
+    return result.p2p_mn, result.p2p_nm
 
 
 def part_and_full(members, i: int, j: int) -> tuple[int, int]:

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .cclb import latent_p2p
+from .executor import InProcess, Task
 from .mesh import CleanMesh, p2p_to_user
 from .network import EdgeMaps, compose
 from .pointmap import corner_points, point_map_from_embeddings
@@ -70,14 +71,17 @@ class CollectionResult:
     def vertex_map(self, i: int, j: int, stage: str = "roi") -> np.ndarray:
         """(N_i,) int64: the vertex of shape j matched to each vertex of shape i at ``stage``."""
         i, j = self._check_shape(i), self._check_shape(j)
+        self._check_stage(stage)
+        if i == j:
+            return np.arange(len(self._cleans[i].from_user), dtype=np.int64)
+        return p2p_to_user(self._clean_map(i, j, stage), self._cleans[i], self._cleans[j])
+
+    def _check_stage(self, stage) -> None:
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
         if STAGES.index(stage) > STAGES.index(self._last_stage):
             raise ValueError(f"stage {stage!r} was not computed: refine_collection ran with "
                              f"last_stage={self._last_stage!r}")
-        if i == j:
-            return np.arange(len(self._cleans[i].from_user), dtype=np.int64)
-        return p2p_to_user(self._clean_map(i, j, stage), self._cleans[i], self._cleans[j])
 
     def point_map(self, i: int, j: int, stage: str = "roi") -> tuple[np.ndarray, np.ndarray]:
         """Precise point map i -> j: (face_ids (N_i,) int64 indexing the faces passed for shape j, barycentric
@@ -112,19 +116,8 @@ class CollectionResult:
             return maps[(i, j)]
         if stage in self._embeddings:
             emb = self._embeddings[stage]
-            covered = self._covered[i] if j == 0 else None
-            if covered is None or not covered.any():
-                maps[(i, j)] = latent_p2p(emb[i], emb[j])
-                return maps[(i, j)]
-            # a part's latent recovery is restricted to the reference vertices it covers, and its trusted
-            # vertices keep their pairwise image (core.groupwise.trusted_vertices)
-            ids = np.flatnonzero(covered)
-            image = ids[latent_p2p(emb[i], emb[j][ids])]
-            trusted = self._trusted_rows(i)
-            if trusted is not None:
-                image[trusted] = self._clean_map(i, j, "pairwise")[trusted]
-            maps[(i, j)] = image
-            return image
+            maps[(i, j)] = latent_map(emb[i], emb[j], *self._latent_limits(i, j))
+            return maps[(i, j)]
         if 0 not in (i, j):
             name_i, name_j = self.names[self._order[i]], self.names[self._order[j]]
             raise ValueError(
@@ -138,6 +131,51 @@ class CollectionResult:
         image = compose(maps, self._paths[(i, j)], len(self._cleans[i].vertices))
         maps[(i, j)] = image
         return image
+
+    def _latent_limits(self, i: int, j: int) -> tuple:
+        """latent_map's (covered, trusted, kept) for the positions i -> j: in a partial collection a part's
+        images of the reference are the reference vertices it covers, and its trusted vertices keep their
+        pairwise image (core.groupwise.trusted_vertices)."""
+        covered = self._covered[i] if j == 0 else None
+        if covered is None or not covered.any():
+            return None, None, None
+        trusted = self._trusted_rows(i)
+        return covered, trusted, None if trusted is None else self._clean_map(i, j, "pairwise")[trusted]
+
+    def vertex_maps(self, requests, runner=None, progress=None):
+        """Yield ((i, j, stage), vertex_map(i, j, stage)) for each (i, j, stage) of ``requests``, one at a time.
+
+        The groupwise and roi maps not computed yet run as tasks on ``runner`` (core.executor; default this
+        process), each shape's embedding sent there once; they are not kept in the result, so that a caller
+        writing them out holds one dense map at a time. progress : optional callable(done, total, label) as
+        those tasks run.
+        """
+        runner = runner or InProcess()
+        requests = list(requests)
+        for i, j, stage in requests:
+            self._check_shape(i), self._check_shape(j), self._check_stage(stage)
+        shared: dict = {}
+
+        def embedding(stage: str, p: int):
+            if (stage, p) not in shared:
+                shared[(stage, p)] = runner.share(self._embeddings[stage][p], f"embedding-{stage}-{self._order[p]}")
+            return shared[(stage, p)]
+
+        remote, tasks = [], []
+        for i, j, stage in requests:
+            a, b = self._check_shape(i), self._check_shape(j)
+            if stage in self._embeddings and a != b and (a, b) not in self._maps[stage]:
+                remote.append((i, j, stage))
+                tasks.append(Task(latent_map, (embedding(stage, a), embedding(stage, b), *self._latent_limits(a, b)),
+                                  f"map-{stage}-{i}-{j}", f"{stage} map {self.names[i]} -> {self.names[j]}"))
+        handles = dict(zip(remote, runner.run(tasks, progress), strict=True))
+        for i, j, stage in requests:
+            if (i, j, stage) not in handles:
+                yield (i, j, stage), self.vertex_map(i, j, stage)
+                continue
+            a, b = self._check_shape(i), self._check_shape(j)
+            (p2p,) = runner.fetch([handles.pop((i, j, stage))])
+            yield (i, j, stage), p2p_to_user(p2p, self._cleans[a], self._cleans[b])
 
     def _trusted_rows(self, i: int) -> np.ndarray | None:
         """(n_i,) bool: the vertices of part i (a position) whose pairwise image the groupwise stages keep."""
@@ -165,4 +203,20 @@ class CollectionResult:
         return None if covered is None else covered[reference.from_user] & reference.represented
 
 
-__all__ = ["CollectionResult", "STAGES"]
+def latent_map(emb_i: np.ndarray, emb_j: np.ndarray, covered: np.ndarray | None = None,
+               trusted: np.ndarray | None = None, kept: np.ndarray | None = None) -> np.ndarray:
+    """(n_i,) vertex map i -> j (clean meshes) from the latent embeddings emb_i (n_i, d), emb_j (n_j, d).
+
+    covered : optional (n_j,) bool, the only vertices of j that may be images; trusted : optional (n_i,) bool
+    rows that take kept (t,) instead of their latent image.
+    """
+    if covered is None:
+        return latent_p2p(emb_i, emb_j)
+    ids = np.flatnonzero(covered)
+    image = ids[latent_p2p(emb_i, emb_j[ids])]
+    if trusted is not None:
+        image[trusted] = kept
+    return image
+
+
+__all__ = ["CollectionResult", "STAGES", "latent_map"]

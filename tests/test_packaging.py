@@ -143,14 +143,24 @@ def _absolute_imports(path: Path) -> set[str]:
     return names
 
 
+OPTIONAL_IMPORTS = {"cli.py": {"trimesh", "distributed"}, "dask_runner.py": {"dask", "distributed"}}
+
+
+def test_the_add_on_never_imports_dask():
+    sources = [REPO_ROOT / "__init__.py", *sorted((REPO_ROOT / "roifmap_addon").rglob("*.py"))]
+    offenders = [str(p.relative_to(REPO_ROOT)) for p in sources if _absolute_imports(p) & {"dask", "distributed"}]
+    assert not offenders
+
+
 def test_core_imports_only_stdlib_and_its_four_dependencies():
     sources = sorted((REPO_ROOT / "core").rglob("*.py"))
     assert sources, "core/ holds no Python files"
     allowed = set(sys.stdlib_module_names) | CORE_THIRD_PARTY
     offenders = {}
     for path in sources:
-        # the command line's mesh reader is its own optional dependency, imported only when it runs
-        optional = {"trimesh"} if path.name == "cli.py" else set()
+        # the command line's optional dependencies, imported only when it runs: the mesh reader, and Dask for
+        # --dask (its runner module is imported by cli.py alone)
+        optional = OPTIONAL_IMPORTS.get(path.name, set())
         bad = _absolute_imports(path) - allowed - optional
         if bad:
             offenders[str(path.relative_to(REPO_ROOT))] = sorted(bad)
