@@ -54,7 +54,8 @@ class OutputOptions:
     match       : INT point attribute, the matched reference vertex
     confidence  : FLOAT point attribute, round-trip agreement through the reference (results.round_trip_confidence)
     write_mode  : REPLACE, ADD or MAX: how roi_group and roi_weight combine with roifmap's previous values
-    overwrite   : also replace same-named data that roifmap did not create
+    overwrite   : also write over same-named data that roifmap did not create; the user's original is put aside
+                  first (hidden) and clear_results puts it back
     write_reference : write the same outputs on the reference (identity map), so all shapes compare side by side
     stage       : whose vertex maps the outputs follow: "auto" (default: "roi" for full shapes, "pairwise" for
                   partial scans), "roi" (the paper's method), "groupwise" or "pairwise". On partial scans the
@@ -153,6 +154,8 @@ class Job:
     reference_colors : (N_0, 4) float32, the colormap the targets receive
     failed : targets left out before the run, name -> reason (their data are untouched, unless they share the
              mesh of a shape that is refined)
+    cleaned : shape name -> the core's notes on what it cleans on that mesh before matching (core.mesh.clean_mesh);
+              shapes with nothing to clean are absent
     """
 
     names: list[str]
@@ -167,6 +170,7 @@ class Job:
     outputs: OutputOptions
     failed: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    cleaned: dict[str, list[str]] = field(default_factory=dict)
 
 
 @dataclass
@@ -207,7 +211,9 @@ def set_roi_from_selection(obj) -> int:
     """Store the selected faces of mesh `obj` (Edit Mode: the live selection) as its ROI; returns their number.
 
     The ROI is an int face attribute (mesh_io.ROI_ATTRIBUTE), so it survives mode changes, undo and saving.
-    Nothing selected: RoifmapError, and any ROI stored before is kept.
+    Refused with RoifmapError, any ROI stored before being kept: nothing selected; in Object Mode, every face
+    selected (what a new primitive or an imported mesh has: the selection was never made, so it is no ROI; in
+    Edit Mode selecting everything is the user's choice and is stored).
     """
     _require_mesh(obj, "reference")
     faces = mesh_io.selected_faces(obj)
@@ -215,6 +221,11 @@ def set_roi_from_selection(obj) -> int:
         raise RoifmapError(
             f"{obj.name}: no faces selected; select the ROI faces in Edit Mode (a face counts when all its "
             "vertices are selected; hidden faces never count)"
+        )
+    if obj.mode != "EDIT" and faces.all():
+        raise RoifmapError(
+            f"every face of {obj.name} is selected and it is not in Edit Mode (a new or imported mesh has every face "
+            "selected): select the ROI faces in Edit Mode, then Set ROI from selected faces"
         )
     mesh_io.write_roi(obj, faces)
     return int(faces.sum())
@@ -302,9 +313,11 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
 
     The geometry is each object's base mesh (Edit Mode changes included), never the modifier result: the outputs
     live on the base mesh's vertices; the report says when modifiers change the vertex count or move the vertices.
-    Targets whose output names are taken by data roifmap did not create, and targets sharing their mesh with the
-    reference or an earlier target (linked duplicates: one mesh, refined once), are left out (Job.failed) so the
-    rest can run; the run is refused when none is left.
+    Targets whose output names are taken by data roifmap did not create, targets sharing their mesh with the
+    reference or an earlier target (linked duplicates: one mesh, refined once), and targets the core cannot use
+    even cleaned (core.mesh.clean_mesh refuses them) are left out (Job.failed) so the rest can run; the run is
+    refused when none is left. Cleanable defects (duplicate and loose vertices, degenerate faces, extra islands)
+    are cleaned by the core on a copy, as in core.refine_collection, and reported once per object (Job.cleaned).
     """
     outputs = outputs or OutputOptions()
     outputs.check()
@@ -326,8 +339,8 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
     for obj in [reference, *targets]:
         if obj.mode == "EDIT":  # Edit Mode changes reach the mesh only when flushed (notes §8.1)
             obj.update_from_editmode()
-        if len(obj.data.polygons) == 0:
-            raise RoifmapError(f"{obj.name} has no faces")
+    if len(reference.data.polygons) == 0:  # a target without faces is left out below, with the core's reason
+        raise RoifmapError(f"{reference.name} has no faces")
     roi_flags = mesh_io.read_roi(reference)
     if roi_flags is None or not roi_flags.any():
         raise RoifmapError(
@@ -355,15 +368,27 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
             raise RoifmapError(f"{reference.name}: " + "; ".join(reasons))
     if not kept:
         raise RoifmapError("no target can be written: " + "; ".join(f"{n}: {r}" for n, r in failed.items()))
+    shapes, tri_polys, cleaned = [], [], {}
+    for obj in [reference, *list(kept)]:
+        vertices, triangles, tri_poly = mesh_io.mesh_arrays(obj)
+        try:
+            notes = _cleaning_notes(obj.name, vertices, triangles, settings, partial and obj != reference)
+        except core.MeshError as exc:
+            if obj == reference:
+                raise RoifmapError(str(exc)) from exc
+            failed[obj.name] = str(exc).removeprefix(f"{obj.name}: ")
+            kept.remove(obj)
+            continue
+        if notes:
+            cleaned[obj.name] = notes
+        shapes.append((vertices, triangles))
+        tri_polys.append(tri_poly)
+    if not kept:
+        raise RoifmapError("no target can be refined: " + "; ".join(f"{n}: {r}" for n, r in failed.items()))
     listed = {reference.name, *(obj.name for obj in targets)}
     for obj in [reference, *kept]:
         warnings += _mesh_warnings(obj, listed)
 
-    shapes, tri_polys = [], []
-    for obj in [reference, *kept]:
-        vertices, triangles, tri_poly = _mesh_arrays_checked(obj)
-        shapes.append((vertices, triangles))
-        tri_polys.append(tri_poly)
     roi_triangles = np.flatnonzero(roi_flags[tri_polys[0]]).astype(np.int64)
     roi_vertices = np.zeros(len(shapes[0][0]), dtype=bool)
     roi_vertices[shapes[0][1][roi_triangles].ravel()] = True
@@ -381,6 +406,25 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
         outputs=outputs,
         failed=failed,
         warnings=warnings,
+        cleaned=cleaned,
+    )
+
+
+def _cleaning_notes(name: str, vertices: np.ndarray, triangles: np.ndarray, settings, part: bool) -> list[str]:
+    """What the core will clean on this shape before matching (core.mesh.clean_mesh, with the eigenpair count
+    core.refine_collection asks for): its notes, each starting with `name`; MeshError when the core cannot use
+    the mesh at all. The mesh itself is never changed: the core matches a cleaned copy and every vertex of the
+    mesh gets results (a dropped vertex those of its nearest kept vertex)."""
+    n_eigs = max(settings.partial_part_eigs if part else settings.n_eigs, settings.n_eigs)
+    return list(core.mesh.clean_mesh(vertices, triangles, name, n_eigs).notes)
+
+
+def _cleaning_line(name: str, notes: list[str]) -> str:
+    """One report line for the cleaning `notes` of shape `name` (the core's, each starting with the name)."""
+    parts = [note.removeprefix(f"{name}: ") for note in notes]
+    return (
+        f"{name}: cleaned for matching (on a copy: the mesh is unchanged and every vertex gets outputs): "
+        + "; ".join(parts)
     )
 
 
@@ -404,19 +448,6 @@ def _mesh_warnings(obj, listed: set[str]) -> list[str]:
             "base mesh and wrote the outputs there (the modifiers carry them along)"
         )
     return warnings
-
-
-def _mesh_arrays_checked(obj) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """mesh_io.mesh_arrays, refusing meshes the core cannot use (loose vertices have no area)."""
-    vertices, triangles, tri_poly = mesh_io.mesh_arrays(obj)
-    used = np.zeros(len(vertices), dtype=bool)
-    used[triangles.ravel()] = True
-    if not used.all():
-        raise RoifmapError(
-            f"{obj.name}: {int((~used).sum())} vertices belong to no face; delete loose vertices "
-            "(Edit Mode > Mesh > Clean Up > Delete Loose)"
-        )
-    return vertices, triangles, tri_poly
 
 
 def solve(job: Job, progress=None) -> dict:
@@ -519,10 +550,12 @@ def apply(job: Job, arrays: dict, *, seconds: float = 0.0) -> RunReport:
     """
     global _LAST
     diagnostics = json.loads(str(arrays["diagnostics"])) if "diagnostics" in arrays else {}
+    reported = {note for notes in job.cleaned.values() for note in notes}  # once, in the line of their object
+    core_failed = diagnostics.get("failed", {})
     report = RunReport(
         reference=job.names[0],
         targets=[TargetReport(name, "failed", reason) for name, reason in job.failed.items()],
-        warnings=list(job.warnings) + [str(w) for w in diagnostics.get("warnings", [])],
+        warnings=list(job.warnings) + [str(w) for w in diagnostics.get("warnings", []) if str(w) not in reported],
         diagnostics=diagnostics,
         seconds=seconds,
     )
@@ -538,17 +571,23 @@ def apply(job: Job, arrays: dict, *, seconds: float = 0.0) -> RunReport:
                 entry.reason = f"its mesh changed during the run ({job.n_vertices[i]} -> {len(obj.data.vertices)})"
             elif reasons := _clashes(obj, job.outputs):
                 entry.reason = "; ".join(reasons)
+            elif i > 0 and f"map_i0_roi_{i}" not in arrays:
+                entry.reason = core_failed.get(name, "the core could not refine it (see the warnings)")
             else:
                 values = _shape_outputs(job, arrays, i)
                 entry.outputs = _write_shape(obj, values, job)
                 obj[mesh_io.RUN_KEY] = _run_record(job, i, diagnostics)
                 entry.status = "written"
+                if name in job.cleaned:
+                    entry.warnings.append(_cleaning_line(name, job.cleaned[name]))
                 entry.roi_vertices = int((values["roi_group"] > 0).sum())
                 if i > 0 and entry.roi_vertices == 0:
                     entry.warnings.append(f"{name}: no vertex maps into the ROI (cut away on this scan?)")
             if i == 0:
                 report.reference = obj.name if obj is not None else name
             report.targets.append(entry)
+    if not job.outputs.write_reference and job.names[0] in job.cleaned:
+        report.warnings.append(_cleaning_line(job.names[0], job.cleaned[job.names[0]]))
     _LAST = RunResult(names=list(job.names), arrays=arrays)
     return report
 
@@ -732,15 +771,17 @@ def transfer_attribute(
     return report
 
 
-def clear_results(objects) -> dict[str, list[str]]:
-    """Remove what roifmap wrote on `objects` (its vertex groups, attributes and run record; never the user's
-    data, and not the stored ROI). Returns object name -> removed names."""
-    removed = {}
+def clear_results(objects) -> dict[str, dict[str, list[str]]]:
+    """Remove what roifmap created on `objects` (its vertex groups, attributes and run record; not the stored
+    ROI) and put back the user's same-named data that a run with ``overwrite`` replaced, as it was before that
+    run (mesh_io.remove_owned). Returns object name -> {"removed": names, "restored": names}."""
+    out = {}
     with mesh_io.object_mode():
         for obj in objects:
             if obj is not None and obj.type == "MESH":
-                removed[obj.name] = mesh_io.remove_owned(obj)
-    return removed
+                removed, restored = mesh_io.remove_owned(obj)
+                out[obj.name] = {"removed": removed, "restored": restored}
+    return out
 
 
 def _view3d_spaces():

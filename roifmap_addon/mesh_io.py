@@ -4,6 +4,9 @@ Everything works on explicit objects. Reads work in Object and Edit Mode (Edit M
 ``update_from_editmode``, notes §8.1); writes of vertex groups and attributes need Object Mode (callers wrap
 them in :func:`object_mode`). Vertex-group names and attributes live on the mesh, so ownership (what roifmap
 created and may replace or remove) is recorded on the mesh too, as a JSON list in ``mesh["roifmap_owned"]``.
+When roifmap is allowed to overwrite the user's own same-named data, it first puts the original aside in a hidden
+attribute (``.roifmap_kept_<k>``, listed in ``mesh["roifmap_kept"]``): the user's attribute itself, renamed, or a
+copy of the user's vertex group weights; :func:`remove_owned` puts it back.
 
 Geometry is always the base mesh (``obj.data``), never the evaluated one: vertex groups and attributes are
 indexed on the base mesh's vertices, and modifiers such as Subdivision change their number.
@@ -21,6 +24,8 @@ import numpy as np
 
 ROI_ATTRIBUTE = "roifmap_roi_faces"  # int FACE attribute on the reference: 1 inside the ROI
 OWNED_KEY = "roifmap_owned"
+KEPT_KEY = "roifmap_kept"  # JSON {"vgroup:<name>" | "attr:<name>": hidden attribute holding the user's original}
+KEPT_PREFIX = ".roifmap_kept_"  # a leading dot hides an attribute from Blender's lists
 RUN_KEY = "roifmap_run"
 
 # Point attribute types a transfer can carry: foreach key and values per vertex.
@@ -263,6 +268,48 @@ def _claim(me, kind: str, name: str) -> None:
     set_owned(me, owned(me) | {f"{kind}:{name}"})
 
 
+def kept(me) -> dict[str, str]:
+    """The user's data roifmap overwrote on mesh `me`: entry ('vgroup:<name>', 'attr:<name>') -> hidden attribute."""
+    raw = me.get(KEPT_KEY)
+    return dict(json.loads(raw)) if isinstance(raw, str) else {}
+
+
+def _set_kept(me, entries: dict[str, str]) -> None:
+    if entries:
+        me[KEPT_KEY] = json.dumps(entries, sort_keys=True)
+    elif KEPT_KEY in me:
+        del me[KEPT_KEY]
+
+
+def _kept_name(me) -> str:
+    taken = set(kept(me).values())
+    k = 0
+    while f"{KEPT_PREFIX}{k}" in taken or me.attributes.get(f"{KEPT_PREFIX}{k}") is not None:
+        k += 1
+    return f"{KEPT_PREFIX}{k}"
+
+
+def _keep_vertex_group(obj, group) -> None:
+    """Copy the weights of the user's vertex group `group` to a hidden FLOAT point attribute (-1: not a member)."""
+    me = obj.data
+    weights = np.full(len(me.vertices), -1.0, dtype=np.float32)
+    index = group.index
+    for vertex in me.vertices:
+        for element in vertex.groups:
+            if element.group == index:
+                weights[vertex.index] = element.weight
+    hidden = _kept_name(me)
+    me.attributes.new(hidden, "FLOAT", "POINT").data.foreach_set("value", weights)
+    _set_kept(me, kept(me) | {f"vgroup:{group.name}": hidden})
+
+
+def _keep_attribute(me, attr) -> None:
+    """Put the user's attribute `attr` aside, unchanged (type, domain, values), under a hidden name."""
+    name, hidden = attr.name, _kept_name(me)
+    attr.name = hidden
+    _set_kept(me, kept(me) | {f"attr:{name}": hidden})
+
+
 # ---------------------------------------------------------------------------------------------- writing
 
 
@@ -289,6 +336,8 @@ def write_vertex_group(obj, name: str, weights: np.ndarray, mode: str = "REPLACE
 
     group = obj.vertex_groups.get(name)
     old = read_vertex_group(obj, name) if group is not None and mode != "REPLACE" else None
+    if group is not None and f"vgroup:{name}" not in owned(obj.data):  # the user's: keep a copy to restore
+        _keep_vertex_group(obj, group)
     if group is None:
         active = obj.vertex_groups.active_index
         group = obj.vertex_groups.new(name=name)
@@ -326,6 +375,9 @@ def write_point_attribute(obj, name: str, data_type: str, values: np.ndarray) ->
     domain differ). Object Mode only."""
     me = obj.data
     attr = me.attributes.get(name)
+    if attr is not None and f"attr:{name}" not in owned(me):  # the user's: put it aside, to restore
+        _keep_attribute(me, attr)
+        attr = None
     if attr is not None and (attr.data_type != data_type or attr.domain != "POINT"):
         me.attributes.remove(attr)
         attr = None
@@ -348,28 +400,59 @@ def set_active_color(obj, name: str) -> bool:
     return True
 
 
-def remove_owned(obj) -> list[str]:
-    """Remove every vertex group and attribute roifmap created on `obj` (nothing else), and the run record;
-    returns the names removed. Object Mode only."""
+def remove_owned(obj) -> tuple[list[str], list[str]]:
+    """Remove every vertex group and attribute roifmap created on `obj`, and the run record; put back the user's
+    own data that an overwriting run replaced (the vertex group keeps its place and gets its weights back; the
+    attribute is the user's own, renamed back). Nothing else is touched. Returns (names removed, names restored).
+    Object Mode only."""
     me = obj.data
-    removed = []
-    for entry in sorted(owned(me)):
+    removed, restored = [], []
+    originals = kept(me)
+    for entry in sorted(owned(me) | set(originals)):
         kind, name = entry.split(":", 1)
+        hidden = originals.get(entry)
+        backup = me.attributes.get(hidden) if hidden else None
         if kind == "vgroup":
             group = obj.vertex_groups.get(name)
-            if group is not None:
+            if backup is not None:
+                weights = np.empty(len(me.vertices), dtype=np.float32)
+                backup.data.foreach_get("value", weights)
+                me.attributes.remove(backup)
+                _restore_vertex_group(obj, group, name, weights)
+                restored.append(name)
+            elif group is not None and hidden is None:  # roifmap's own (if the copy was lost, the user's stays)
                 obj.vertex_groups.remove(group)
                 removed.append(name)
         else:
             attr = me.attributes.get(name)
-            if attr is not None:
+            if attr is not None and entry in owned(me) and (hidden is None or backup is not None):
                 me.attributes.remove(attr)
                 removed.append(name)
+            backup = me.attributes.get(hidden) if hidden else None  # references die when a layer is removed
+            if backup is not None and me.attributes.get(name) is None:
+                backup.name = name
+                restored.append(name)
     set_owned(me, set())
+    _set_kept(me, {})
     if RUN_KEY in obj:
         del obj[RUN_KEY]
     me.update()
-    return removed
+    return removed, restored
+
+
+def _restore_vertex_group(obj, group, name: str, weights: np.ndarray) -> None:
+    """Give vertex group `name` (`group`, or created again if the user removed it) exactly the (N,) `weights`
+    (-1: not a member), in place, so its index and lock stay."""
+    if group is None:
+        active = obj.vertex_groups.active_index
+        group = obj.vertex_groups.new(name=name)
+        if active >= 0:
+            obj.vertex_groups.active_index = active
+    group.remove(range(len(weights)))
+    levels, inverse = np.unique(weights, return_inverse=True)
+    for level_id, level in enumerate(levels):
+        if level >= 0:
+            group.add(np.flatnonzero(inverse == level_id).tolist(), float(level), "REPLACE")
 
 
 # ---------------------------------------------------------------------------------------------- modes

@@ -51,9 +51,10 @@ def _reference(op, context):
     return obj
 
 
-def _store_roi(op, context, store) -> set[str]:
-    """Run ``store(reference) -> face count`` and report its outcome (the ROI operators' common body)."""
-    obj = _reference(op, context)
+def _store_roi(op, context, store, obj=None) -> set[str]:
+    """Run ``store(obj) -> face count`` on `obj` (default: the reference) and report its outcome (the ROI
+    operators' common body)."""
+    obj = obj or _reference(op, context)
     if obj is None:
         return {"CANCELLED"}
     try:
@@ -66,14 +67,30 @@ def _store_roi(op, context, store) -> set[str]:
 
 
 class ROIFMAP_OT_set_roi_from_selection(bpy.types.Operator):
-    """Store the selected faces of the reference as its ROI (kept through mode changes, undo and saving)"""
+    """Store the faces selected in Edit Mode as the ROI (kept through mode changes, undo and saving); the mesh in
+    Edit Mode becomes the Reference"""
 
     bl_idname = "roifmap.set_roi_from_selection"
     bl_label = "Set ROI from Selected Faces"
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        return _store_roi(self, context, api.set_roi_from_selection)
+        # the mesh being edited is the one whose faces the user selected: it becomes the Reference, and says so
+        props = _props(context)
+        edited = context.edit_object if context.mode == "EDIT_MESH" else None
+        if edited is None or props.reference == edited:
+            return _store_roi(self, context, api.set_roi_from_selection)
+        result = _store_roi(self, context, api.set_roi_from_selection, edited)
+        if result == {"FINISHED"}:
+            previous = props.reference
+            props.reference = edited
+            note = f" instead of {previous.name}" if previous is not None else ""
+            for k in reversed([k for k, t in enumerate(props.targets) if t.object == edited]):
+                props.targets.remove(k)
+                note += ", and left the targets"
+            props.targets_index = max(0, min(props.targets_index, len(props.targets) - 1))
+            self.report({"INFO"}, f"{edited.name} is now the Reference{note} (it is the mesh in Edit Mode)")
+        return result
 
 
 class ROIFMAP_OT_set_roi_from_vertex_group(bpy.types.Operator):
@@ -331,7 +348,8 @@ class ROIFMAP_OT_refine_and_transfer(bpy.types.Operator):
 
 
 class ROIFMAP_OT_clear_results(bpy.types.Operator):
-    """Remove what roifmap wrote on the reference and the targets (never your own vertex groups or attributes)"""
+    """Remove what roifmap created on the reference and the targets; your own vertex groups and attributes stay,
+    and those that Overwrite user data replaced are put back as they were"""
 
     bl_idname = "roifmap.clear_results"
     bl_label = "Clear Results"
@@ -339,9 +357,13 @@ class ROIFMAP_OT_clear_results(bpy.types.Operator):
 
     def execute(self, context):
         props = _props(context)
-        removed = api.clear_results([props.reference, *props.target_objects()])
-        count = sum(len(v) for v in removed.values())
-        self.report({"INFO"}, f"roifmap: removed {count} outputs from {len(removed)} objects")
+        cleared = api.clear_results([props.reference, *props.target_objects()])
+        count = sum(len(v["removed"]) for v in cleared.values())
+        message = f"roifmap: removed {count} outputs from {len(cleared)} objects"
+        restored = [f"{name} on {obj}" for obj, v in cleared.items() for name in v["restored"]]
+        if restored:
+            message += "; put back your own data that Overwrite had replaced: " + ", ".join(restored)
+        self.report({"INFO"}, message)
         return {"FINISHED"}
 
 

@@ -135,7 +135,8 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
     overwrite: BoolProperty(
         name="Overwrite user data",
         default=False,
-        description="Also replace vertex groups and attributes of the same names that roifmap did not create",
+        description="Also write over your own vertex groups and attributes of the same names. Your originals are "
+        "put aside first (hidden), and Clear Results puts them back as they were",
     )
     # carrying more (issue item 5)
     transfer_source: StringProperty(

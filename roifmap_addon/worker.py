@@ -67,7 +67,8 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
     roi_triangles : (R,) int64 triangle ids on the reference
     Returns {"map_i0_<stage>_<i>": (N_i,) ids on the reference, "map_0i_<stage>_<i>": (N_0,) ids on shape i,
     "roi_function_<i>": (N_i,) float, "roi_mask_<i>": (N_i,) bool, "covered_<i>": (N_0,) bool (partial only),
-    "diagnostics": 0-d str (JSON)} for every shape i >= 1 and stage in STAGES; roi_* also for i = 0.
+    "diagnostics": 0-d str (JSON)} for every shape i >= 1 and stage in STAGES; roi_* also for i = 0. A shape
+    the core could not refine (in diagnostics["failed"] with the reason) has no arrays.
     progress(fraction, message) sees the core's run up to MAPS_FROM and then the vertex maps, which the
     core computes when they are asked for (a nearest-neighbour search each: minutes on 50k-vertex shapes).
     """
@@ -78,6 +79,8 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
     )
     out = {"roi_function_0": np.asarray(result.roi_function(0)), "roi_mask_0": np.asarray(result.roi_mask(0))}
     for i in range(1, len(shapes)):
+        if i in result.failed:  # not refined (the diagnostics say why): no arrays, the others are written
+            continue
         report(MAPS_FROM + (1 - MAPS_FROM) * (i - 1) / (len(shapes) - 1), f"vertex maps of {result.names[i]}")
         for stage in STAGES:
             out[f"map_i0_{stage}_{i}"] = np.asarray(result.vertex_map(i, 0, stage), dtype=np.int64)

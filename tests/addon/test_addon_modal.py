@@ -107,16 +107,29 @@ def test_escape_cancels_and_leaves_every_object_as_it_was(bpy, operator, scene):
     assert run.process.poll() is not None and not os.path.exists(run.dir)
 
 
-def test_worker_errors_are_reported_and_nothing_is_written(bpy, operator, scene):
+def test_worker_errors_are_reported_and_nothing_is_written(bpy, api, operator, scene, monkeypatch):
     reference, targets = scene
-    flat = add_mesh(bpy, "flat", np.zeros((4, 3)), np.array([[0, 1, 2], [0, 2, 3]]))  # zero area
-    bpy.context.scene.roifmap.targets.add().object = flat
+    # the worker finds no input (this process writes it under another name): it fails, after starting
+    monkeypatch.setattr(api.worker, "INPUT_FILE", "elsewhere.npz")
     assert operator.start(bpy.context) == {"RUNNING_MODAL"}
     result, _ = _drive(bpy.context, operator, timeout=60.0)
     assert result == {"CANCELLED"}
     level, message = operator.reports[-1]
-    assert level == "ERROR" and "flat" in message and "zero area" in message
-    assert not any(_written(o) for o in (reference, *targets, flat))
+    assert level == "ERROR" and message.startswith("roifmap: ") and "input.npz" in message, message
+    assert not any(_written(o) for o in (reference, *targets))
+
+
+def test_a_target_the_core_cannot_use_is_left_out_and_the_others_are_written(bpy, operator, scene):
+    reference, targets = scene
+    flat = add_mesh(bpy, "flat", np.zeros((4, 3)), np.array([[0, 1, 2], [0, 2, 3]]))  # zero area
+    bpy.context.scene.roifmap.targets.add().object = flat
+    assert operator.start(bpy.context) == {"RUNNING_MODAL"}
+    assert ("WARNING", "flat: left out, the surface has zero area") in operator.reports
+    result, _ = _drive(bpy.context, operator, timeout=60.0)
+    assert result == {"FINISHED"}
+    assert all(_written(o) for o in (reference, *targets)) and not _written(flat)
+    summary = "roifmap (reference): written: reference, shape_1, shape_2 | failed: flat (the surface has zero area)"
+    assert operator.reports[-1] == ("INFO", summary)
 
 
 def test_objects_removed_during_the_run_are_reported(bpy, operator, scene):

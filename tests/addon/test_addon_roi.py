@@ -134,3 +134,65 @@ def test_roi_on_a_non_mesh_reference_is_refused(bpy, api):
     bpy.context.scene.collection.objects.link(empty)
     with pytest.raises(api.RoifmapError, match="empty is a empty object, not a mesh"):
         api.set_roi_from_selection(empty)
+
+
+class _Reporter:
+    """A stand-in for an operator instance: collects report() calls (bpy.ops shows only ERROR ones, as exceptions)."""
+
+    def __init__(self):
+        self.reports = []
+
+    def report(self, level, message):
+        self.reports.append((next(iter(level)), message))
+
+
+def test_set_roi_uses_the_mesh_in_edit_mode_and_makes_it_the_reference(bpy, addon, reference, collection, roi_faces):
+    import importlib
+
+    ops = importlib.import_module(f"{addon.__name__}.roifmap_addon.ops")
+    flags = np.zeros(len(reference.data.polygons), dtype=np.int32)
+    flags[roi_faces] = 1
+    reference.data.attributes.new("roifmap_roi_faces", "INT", "FACE").data.foreach_set("value", flags)
+    s = collection.shapes[1]
+    other = add_mesh(bpy, "other", s.vertices, s.faces)
+    bpy.context.scene.roifmap.targets.add().object = other
+    # a mesh in Edit Mode with nothing selected: refused, and the Reference stays
+    _edit_select(bpy, other, np.zeros(0, dtype=int))
+    op = _Reporter()
+    assert ops.ROIFMAP_OT_set_roi_from_selection.execute(op, bpy.context) == {"CANCELLED"}
+    assert op.reports == [("ERROR", op.reports[0][1])] and "other: no faces selected" in op.reports[0][1]
+    assert bpy.context.scene.roifmap.reference == reference
+    picked = np.arange(0, 300, 3)
+    # the Reference field still names "reference", but the user edits "other" and selects its faces there
+    _edit_select(bpy, other, picked)
+    assert bpy.context.scene.roifmap.reference == reference and bpy.context.mode == "EDIT_MESH"
+
+    op = _Reporter()
+    assert ops.ROIFMAP_OT_set_roi_from_selection.execute(op, bpy.context) == {"FINISHED"}
+
+    assert bpy.context.scene.roifmap.reference == other
+    assert [t.object for t in bpy.context.scene.roifmap.targets] == []  # a reference cannot also be a target
+    assert any(level == "INFO" and "other is now the Reference" in message for level, message in op.reports), op.reports
+    assert other.mode == "EDIT" and bpy.context.view_layer.objects.active == other
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(_stored(other), picked)
+    np.testing.assert_array_equal(_stored(reference), roi_faces)  # the former reference's ROI is left as it was
+
+
+def test_object_mode_refuses_a_selection_of_every_face(bpy, api):
+    bpy.ops.mesh.primitive_monkey_add()  # a fresh primitive: Object Mode, every face selected
+    monkey = bpy.context.active_object
+    bpy.context.scene.roifmap.reference = monkey
+    assert monkey.mode == "OBJECT"
+    with pytest.raises(RuntimeError, match="every face of Suzanne is selected"):
+        bpy.ops.roifmap.set_roi_from_selection()
+    with pytest.raises(api.RoifmapError, match="every face of Suzanne is selected"):
+        api.set_roi_from_selection(monkey)
+    assert "roifmap_roi_faces" not in monkey.data.attributes
+
+    # a part of the faces, selected in Object Mode data (as a script would), is stored as it is
+    chosen = np.zeros(len(monkey.data.polygons), dtype=bool)
+    chosen[::4] = True
+    monkey.data.polygons.foreach_set("select", chosen)
+    bpy.ops.roifmap.set_roi_from_selection()
+    np.testing.assert_array_equal(_stored(monkey), np.flatnonzero(chosen))

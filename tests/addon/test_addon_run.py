@@ -1,6 +1,7 @@
 """Refine and transfer, end to end on a generated collection: the outputs, their accuracy against ground truth,
-idempotent reruns, one undo step, write modes, ownership of same-named data, bad input, Clear results, and
-carrying other reference data through the maps."""
+idempotent reruns, one undo step, write modes, ownership of same-named data, bad input, cleaning of mesh defects,
+Clear results (restoring the user's data an overwrite replaced), and carrying other reference data through the
+maps."""
 
 import json
 
@@ -290,9 +291,119 @@ def test_partial_scans_get_zero_confidence_where_the_reference_has_no_counterpar
         assert confidence[covered[match]].mean() > 0.2
 
 
-def test_loose_vertices_are_refused_with_a_clear_message(bpy, api, scene):
+def _cleaning_lines(report, name: str) -> list[str]:
+    """The report's lines (run warnings and every target's) that say what was cleaned on object `name`."""
+    lines = report.warnings + [w for t in report.targets for w in t.warnings]
+    words = ("welded", "dropped", "connected components", "belong to no face")
+    return [line for line in lines if line.startswith(f"{name}:") and any(w in line for w in words)]
+
+
+def test_cleanable_defects_are_cleaned_reported_once_and_a_bad_target_blocks_no_other(bpy, api, collection, roi_faces):
+    ref, s1, s2 = collection.shapes
+    # shape_1: a duplicate vertex (a seam: one face uses a copy of vertex a) and an extra island far away
+    a = int(s1.faces[0, 0])
+    v1 = np.vstack([s1.vertices, s1.vertices[a], s1.vertices[:4] + 50.0])
+    f1 = s1.faces.copy()
+    f1[0, 0] = len(s1.vertices)
+    island = len(s1.vertices) + 1 + np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    f1 = np.vstack([f1, island])
+    # shape_2: a loose vertex, and a degenerate face (a vertex used twice) on existing vertices
+    v2 = np.vstack([s2.vertices, [[9.0, 9.0, 9.0]]])
+    b, c = (int(x) for x in s2.faces[0, :2])
+    f2 = np.vstack([s2.faces, [[b, c, b]]])
+    reference = add_mesh(bpy, "reference", ref.vertices, ref.faces)
+    flags = np.zeros(len(ref.faces), dtype=np.int32)
+    flags[roi_faces] = 1
+    reference.data.attributes.new("roifmap_roi_faces", "INT", "FACE").data.foreach_set("value", flags)
+    shape_1 = add_mesh(bpy, "shape_1", v1, f1)
+    shape_2 = add_mesh(bpy, "shape_2", v2, f2)
+    bad = add_mesh(bpy, "bad", np.eye(3), np.array([[0, 1, 2]]))  # a single triangle: nothing to match
+    points = add_mesh(bpy, "points", np.eye(3), np.zeros((0, 3), dtype=int))  # no face at all
+    geometry = {o.name: (_coordinates(o), len(o.data.polygons)) for o in (shape_1, shape_2, bad, points)}
+
+    report = api.refine_and_transfer(reference, [shape_1, shape_2, bad, points], settings=SMALL)
+
+    assert report.failed.keys() == {"bad", "points"}, report.failed
+    assert "single face" in report.failed["bad"] and "no faces" in report.failed["points"], report.failed
+    assert report.written == ["reference", "shape_1", "shape_2"]
+    for obj in (bad, points):
+        assert "roifmap_run" not in obj and not obj.vertex_groups and not _outputs(obj)
+    for obj in (shape_1, shape_2, bad, points):  # the meshes themselves are never changed
+        np.testing.assert_array_equal(_coordinates(obj), geometry[obj.name][0])
+        assert len(obj.data.polygons) == geometry[obj.name][1]
+    for obj, words in ((shape_1, ("welded 1 duplicate", "2 connected components")), (shape_2, ("belong to no face",
+                                                                                               "degenerate"))):
+        lines = _cleaning_lines(report, obj.name)
+        assert len(lines) == 1, lines  # reported once per object
+        assert all(w in lines[0] for w in words), lines[0]
+        assert len(obj.data.attributes["roifmap_match"].data) == len(obj.data.vertices)  # every vertex gets outputs
+    assert _cleaning_lines(report, "reference") == []
+    # the matching itself is as good as on the clean shapes
+    for i, obj in ((1, shape_1), (2, shape_2)):
+        n = len(collection.shapes[i].vertices)
+        truth_roi = _true_roi(collection, roi_faces, i)
+        got = group_weights(obj, "roifmap_roi")[:n] > 0
+        iou = (got & truth_roi).sum() / (got | truth_roi).sum()
+        assert iou > 0.8, (obj.name, iou)
+
+
+def _coordinates(obj) -> np.ndarray:
+    co = np.zeros(3 * len(obj.data.vertices), dtype=np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def test_clear_results_restores_the_users_data_that_overwrite_replaced(bpy, api, scene, tmp_path):
     reference, targets = scene
-    targets[1].data.vertices.add(1)  # a vertex on no face
-    with pytest.raises(api.RoifmapError, match="shape_2: 1 vertices belong to no face"):
-        api.refine_and_transfer(reference, targets, settings=SMALL)
-    assert "roifmap_run" not in targets[0]
+    target = targets[0]
+    n = len(target.data.vertices)
+    rng = np.random.default_rng(7)
+    first = target.vertex_groups.new(name="user_first")
+    first.add([3], 1.0, "REPLACE")
+    mine = target.vertex_groups.new(name="roifmap_roi")  # the user's own group, with the output's name
+    members = np.flatnonzero(rng.random(n) < 0.3)
+    weights = np.zeros(n)
+    weights[members] = rng.uniform(0.1, 0.9, len(members)).round(2)
+    for level in np.unique(weights[members]):
+        mine.add(np.flatnonzero(weights == level).tolist(), float(level), "REPLACE")
+    mine.lock_weight = True
+    confidence = rng.normal(size=n).astype(np.float32)  # the user's attribute, same name and type as an output
+    target.data.attributes.new("roifmap_confidence", "FLOAT", "POINT").data.foreach_set("value", confidence)
+    corners = len(target.data.loops)
+    paint = rng.random(4 * corners).astype(np.float32)  # same name as an output, another type and domain
+    target.data.attributes.new("roifmap_color", "FLOAT_COLOR", "CORNER").data.foreach_set("color", paint)
+
+    report = api.refine_and_transfer(reference, targets, settings=SMALL, outputs=api.OutputOptions(overwrite=True))
+    assert report.ok
+    assert group_weights(target, "roifmap_roi").max() == 1.0  # overwritten by the transferred ROI
+    assert target.data.attributes["roifmap_color"].domain == "POINT"
+    # the run's outputs (and what they replaced) survive Edit Mode and save/reload before the user clears them
+    bpy.context.view_layer.objects.active = target
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    path = tmp_path / "overwritten.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    target = bpy.data.objects["shape_1"]
+
+    bpy.ops.roifmap.clear_results()
+
+    assert [g.name for g in target.vertex_groups] == ["user_first", "roifmap_roi"]  # still there, same place
+    np.testing.assert_allclose(group_weights(target, "roifmap_roi"), weights, atol=1e-6)
+    in_group = np.array([any(g.group == 1 for g in v.groups) for v in target.data.vertices])
+    np.testing.assert_array_equal(in_group, weights > 0)  # the same members
+    assert target.vertex_groups["roifmap_roi"].lock_weight
+    np.testing.assert_allclose(group_weights(target, "user_first"), np.eye(n)[3])
+    attr = target.data.attributes["roifmap_confidence"]
+    assert (attr.domain, attr.data_type) == ("POINT", "FLOAT")
+    np.testing.assert_array_equal(point_attribute(target, "roifmap_confidence"), confidence)
+    attr = target.data.attributes["roifmap_color"]
+    assert (attr.domain, attr.data_type) == ("CORNER", "FLOAT_COLOR")
+    got = np.zeros(4 * corners, dtype=np.float32)
+    attr.data.foreach_get("color", got)
+    np.testing.assert_array_equal(got, paint)
+    # what roifmap created is gone, and nothing of its own is left behind (no hidden copies, no records)
+    left = {a.name for a in target.data.attributes if "roifmap" in a.name}
+    assert left == {"roifmap_confidence", "roifmap_color"}, left
+    assert "roifmap_run" not in target and not any(k.startswith("roifmap") for k in target.data.keys())
+    assert _outputs(bpy.data.objects["shape_2"]) == set()
