@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 from .align import deform_part, geodesic_correction, icp_rigid, ransac_rigid
 from .fspm import descriptor_nn_map, estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
-from .pairwise import PairMaps, maps_to_user, prepare_shape
+from .pairmaps import PairMaps, maps_to_user, prepare_shape
 from .sampling import farthest_point_sampling
 from .settings import Settings
 from .shot import shot, vertex_normals

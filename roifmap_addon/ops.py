@@ -9,6 +9,7 @@ in background mode (INVOKE falls back to execute there) and for scripts.
 
 from __future__ import annotations
 
+import json
 import time
 
 import bpy
@@ -29,14 +30,30 @@ def _prefs():
     return getattr(addon, "preferences", None)
 
 
+def _remember(summary: str, ok: bool, warnings=()) -> None:
+    """Keep the outcome of the last run or transfer for the panel (the Info log has each line too)."""
+    state = bpy.context.window_manager.roifmap_state
+    state.last_report, state.last_ok = summary, ok
+    state.last_warnings.clear()
+    for warning in warnings:
+        state.last_warnings.add().text = warning
+
+
+def _refused(op, message: str, level: str = "ERROR") -> set[str]:
+    """Report a run that wrote nothing (refused, cancelled, failed), in the Info log and the panel."""
+    op.report({level}, message)
+    _remember(message, False)
+    return {"CANCELLED"}
+
+
 def _report_run(op, report: api.RunReport) -> set[str]:
-    """Send a RunReport to the info bar: one line per failed target, warnings, and the summary."""
-    for name, reason in report.failed.items():
-        op.report({"WARNING"}, f"{name}: {reason}")
-    for warning in report.warnings + [w for t in report.targets for w in t.warnings]:
+    """Send a RunReport to the info bar and the panel: one line per failed target, warnings, and the summary."""
+    warnings = [f"{name}: {reason}" for name, reason in report.failed.items()]
+    warnings += report.warnings + [w for t in report.targets for w in t.warnings]
+    for warning in warnings:
         op.report({"WARNING"}, warning)
     op.report({"INFO"} if report.written else {"ERROR"}, report.summary())
-    bpy.context.window_manager.roifmap_state.last_report = report.summary()
+    _remember(report.summary(), bool(report.written), warnings)
     return {"FINISHED"} if report.written else {"CANCELLED"}
 
 
@@ -94,15 +111,17 @@ class ROIFMAP_OT_set_roi_from_selection(bpy.types.Operator):
 
 
 class ROIFMAP_OT_set_roi_from_vertex_group(bpy.types.Operator):
-    """Store as ROI the faces of the reference whose vertices all belong to the chosen vertex group"""
+    """Store as ROI the faces of the reference whose vertices all have at least the threshold's weight in the chosen
+    vertex group"""
 
     bl_idname = "roifmap.set_roi_from_vertex_group"
     bl_label = "Set ROI from Vertex Group"
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        group = _props(context).roi_vertex_group
-        return _store_roi(self, context, lambda obj: api.set_roi_from_vertex_group(obj, group))
+        props = _props(context)
+        group, threshold = props.roi_vertex_group, props.roi_vertex_group_threshold
+        return _store_roi(self, context, lambda obj: api.set_roi_from_vertex_group(obj, group, threshold))
 
 
 class ROIFMAP_OT_select_roi(bpy.types.Operator):
@@ -269,11 +288,9 @@ class ROIFMAP_OT_refine_and_transfer(bpy.types.Operator):
                 progress=_blocking_progress,
             )
         except core.Cancelled:
-            self.report({"WARNING"}, "roifmap: cancelled, nothing was written")
-            return {"CANCELLED"}
+            return _refused(self, "roifmap: cancelled, nothing was written", "WARNING")
         except api.RoifmapError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return _refused(self, str(exc))
         return _report_run(self, report)
 
     def invoke(self, context, event):
@@ -297,15 +314,13 @@ class ROIFMAP_OT_refine_and_transfer(bpy.types.Operator):
                 outputs=props.outputs(),
             )
         except api.RoifmapError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return _refused(self, str(exc))
         for name, reason in job.failed.items():
             self.report({"WARNING"}, f"{name}: left out, {reason}")
         try:
             self._run = api.WorkerRun(job)
         except OSError as exc:
-            self.report({"ERROR"}, f"roifmap: could not start the worker process ({exc})")
-            return {"CANCELLED"}
+            return _refused(self, f"roifmap: could not start the worker process ({exc})")
         wm = context.window_manager
         self._timer = wm.event_timer_add(TIMER_S, window=context.window)
         wm.roifmap_state.running = True
@@ -328,11 +343,9 @@ class ROIFMAP_OT_refine_and_transfer(bpy.types.Operator):
         run, self._run = self._run, None
         try:
             if status == "cancelled":
-                self.report({"WARNING"}, "roifmap: cancelled, nothing was written")
-                return {"CANCELLED"}
+                return _refused(self, "roifmap: cancelled, nothing was written", "WARNING")
             if status == "error":
-                self.report({"ERROR"}, f"roifmap: {run.error}")
-                return {"CANCELLED"}
+                return _refused(self, f"roifmap: {run.error}")
             report = api.apply(run.job, run.result(), seconds=time.perf_counter() - run.started)
             return _report_run(self, report)
         finally:
@@ -389,13 +402,13 @@ class ROIFMAP_OT_transfer_attribute(bpy.types.Operator):
                 overwrite=props.overwrite,
             )
         except api.RoifmapError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return _refused(self, str(exc))
         return _report_run(self, report)
 
 
 class ROIFMAP_OT_show_colormap(bpy.types.Operator):
-    """Show roifmap's colour output on the reference and the targets in every 3D view (Solid, Attribute colour)"""
+    """Show roifmap's colour output on the reference and the targets in every 3D view (Solid, Attribute colour);
+    press again to go back to the shading and active colour attributes from before"""
 
     bl_idname = "roifmap.show_colormap"
     bl_label = "Show Colormap"
@@ -412,10 +425,21 @@ class ROIFMAP_OT_show_colormap(bpy.types.Operator):
 
     def execute(self, context):
         props = _props(context)
+        state = context.window_manager.roifmap_state
         outputs = props.outputs()
         name = outputs.color if self.which == "COLORMAP" else outputs.roi_color
-        views = api.show_colormap([props.reference, *props.target_objects()], name)
-        self.report({"INFO"}, f"roifmap: showing '{name}' in {views} 3D views")
+        objects = [props.reference, *props.target_objects()]
+        shown = state.shown_color and api.showing(objects, state.shown_color)
+        if shown and state.shown_color == name:  # pressed again: back to what was shown before
+            views = api.restore_view(json.loads(state.shown_restore))
+            state.shown_color = state.shown_restore = ""
+            self.report({"INFO"}, f"roifmap: {views} 3D views back to their shading before '{name}'")
+            return {"FINISHED"}
+        if not shown:  # from the colormap to the ROI and back, what is put back stays the user's own view
+            state.shown_restore = json.dumps(api.view_state(objects))
+        views = api.show_colormap(objects, name)
+        state.shown_color = name
+        self.report({"INFO"}, f"roifmap: showing '{name}' in {views} 3D views (press again to go back)")
         return {"FINISHED"}
 
 

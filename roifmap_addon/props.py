@@ -1,8 +1,10 @@
 """Blender properties of roifmap: the scene's run setup, the window manager's job state, the preferences.
 
 ``Scene.roifmap`` (saved with the file, undoable): reference, targets, partial toggle, parameters (defaults read
-from core.Settings, the paper's values), output names and write mode. ``WindowManager.roifmap_state`` (not saved,
-not undone): progress of the running job. The ROI itself lives on the reference mesh (mesh_io.ROI_ATTRIBUTE).
+from core.Settings, the paper's values; plain words in the panel, the paper's symbols in the tooltips), output
+names and write mode. ``WindowManager.roifmap_state`` (not saved, not undone): progress of the running job, the
+last run's summary and warnings, and what Show Colormap replaced. The ROI itself lives on the reference mesh
+(mesh_io.ROI_ATTRIBUTE).
 """
 
 from __future__ import annotations
@@ -64,7 +66,15 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
     roi_vertex_group: StringProperty(
         name="Vertex group", description="Vertex group of the reference to make the ROI from", search=_reference_groups
     )
-    # parameters (paper defaults: core.Settings)
+    roi_vertex_group_threshold: FloatProperty(
+        name="Threshold",
+        min=0.0,
+        max=1.0,
+        default=0.5,
+        subtype="FACTOR",
+        description="A face joins the ROI when every one of its vertices has at least this weight in the group",
+    )
+    # parameters (paper defaults: core.Settings). Plain words in the panel, the paper's symbol in the tooltip
     roi_transfer: EnumProperty(
         name="ROI transfer",
         items=(
@@ -72,25 +82,62 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
             ("functional", "Functional", "Carry the ROI indicator through the functional maps (smooth)"),
         ),
         default=_DEFAULTS.roi_transfer,
+        description="How the reference's ROI is carried to each shape before its local harmonics are built",
     )
-    cclb_k: IntProperty(name="K", min=0, max=200, default=_DEFAULTS.cclb_k,
-                        description="Final size of the global maps in the groupwise refinement (0: the pairwise "
-                                    "resolution)")
-    cclb_m: IntProperty(name="M", min=0, max=200, default=_DEFAULTS.cclb_m,
-                        description="Size of the latent basis at the final size (0: 90 % of K)")
-    lmh_k: IntProperty(name="K'", min=2, max=100, default=_DEFAULTS.lmh_k, description="Localized harmonics per shape")
-    lmh_m: IntProperty(name="M'", min=1, max=100, default=_DEFAULTS.lmh_m, description="Local latent vectors")
+    cclb_k: IntProperty(
+        name="Global basis size",
+        min=0,
+        max=200,
+        default=_DEFAULTS.cclb_k,
+        description="Final number of global harmonics in the groupwise refinement (0: the size of the refined "
+        "pairwise maps). Paper: K",
+    )
+    cclb_m: IntProperty(
+        name="Shared global vectors",
+        min=0,
+        max=200,
+        default=_DEFAULTS.cclb_m,
+        description="Vectors of the consistent latent basis shared by all shapes, at the final size (0: 90 % of "
+        "the global basis size). Paper: M",
+    )
+    lmh_k: IntProperty(
+        name="Local harmonics",
+        min=2,
+        max=100,
+        default=_DEFAULTS.lmh_k,
+        description="Localized harmonics per shape: functions concentrated on its ROI that complement the global "
+        "ones. Paper: K'",
+    )
+    lmh_m: IntProperty(
+        name="Shared local vectors",
+        min=1,
+        max=100,
+        default=_DEFAULTS.lmh_m,
+        description="Local latent vectors shared by all shapes, built from their localized harmonics. Paper: M'",
+    )
     lmh_mode: EnumProperty(
-        name="μ, η",
+        name="Local weights",
         items=(
             ("auto", "Auto", "Per shape, the smallest locality weight keeping the harmonics inside the ROI"),
             ("relative", "Relative", "μ and η are multiples of the K-th eigenvalue of the unit-area shape"),
             ("absolute", "Absolute", "μ and η in the scene's units (1/area), as in the paper's Table 1"),
         ),
         default=_DEFAULTS.lmh_mode,
+        description="How the locality and orthogonality weights of the localized harmonics are set. Paper: μ, η",
     )
-    lmh_mu: FloatProperty(name="μ", min=0.0, default=_DEFAULTS.lmh_mu, description="Locality weight")
-    lmh_eta: FloatProperty(name="η", min=0.0, default=_DEFAULTS.lmh_eta, description="Orthogonality weight")
+    lmh_mu: FloatProperty(
+        name="Locality",
+        min=0.0,
+        default=_DEFAULTS.lmh_mu,
+        description="Locality weight: how strongly the localized harmonics are kept inside the ROI. Paper: μ",
+    )
+    lmh_eta: FloatProperty(
+        name="Orthogonality",
+        min=0.0,
+        default=_DEFAULTS.lmh_eta,
+        description="Orthogonality weight: how strongly the localized harmonics are kept orthogonal to the global "
+        "ones. Paper: η",
+    )
     partial_refine: EnumProperty(
         name="Partial refinement",
         items=(
@@ -100,11 +147,25 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
         default=_DEFAULTS.partial_refine,
     )
     partial_iters: IntProperty(
-        name="Alg. 1 iterations", min=1, max=50, default=_DEFAULTS.partial_iters, description="Partial ZoomOut steps"
+        name="Partial refinement steps",
+        min=1,
+        max=50,
+        default=_DEFAULTS.partial_iters,
+        description="Steps of Bidirectional Partial ZoomOut on partial scans. Paper: n_ZM (Algorithm 1)",
     )
-    fit_k: IntProperty(name="Fit size", min=4, max=200, default=_DEFAULTS.fit_k, description="Initial map size")
+    fit_k: IntProperty(
+        name="Initial map size",
+        min=4,
+        max=200,
+        default=_DEFAULTS.fit_k,
+        description="Harmonics of the functional map first fitted between two shapes (the paper fits 60)",
+    )
     zoomout_k_final: IntProperty(
-        name="ZoomOut size", min=4, max=300, default=_DEFAULTS.zoomout_k_final, description="Refined map size"
+        name="Refined map size",
+        min=4,
+        max=300,
+        default=_DEFAULTS.zoomout_k_final,
+        description="Harmonics of the pairwise maps after refinement: ZoomOut's final size",
     )
     # outputs
     out_roi_group: StringProperty(name="ROI group", default=_OUT.roi_group)
@@ -187,11 +248,22 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
         )
 
 
+class ROIFMAP_PG_message(bpy.types.PropertyGroup):
+    text: StringProperty()
+
+
 class ROIFMAP_PG_state(bpy.types.PropertyGroup):
     running: BoolProperty(default=False)
     progress: FloatProperty(default=0.0, min=0.0, max=1.0, subtype="FACTOR")
     message: StringProperty(default="")
+    # the last run or transfer, as the panel shows it: the summary, whether anything was written, every warning
     last_report: StringProperty(default="")
+    last_ok: BoolProperty(default=True)
+    last_warnings: CollectionProperty(type=ROIFMAP_PG_message)
+    # Show Colormap / Show ROI: the colour attribute shown ("" when none), and the views and active colours it
+    # replaced (api.view_state, as JSON), which pressing the same button again puts back
+    shown_color: StringProperty(default="")
+    shown_restore: StringProperty(default="")
 
 
 class ROIFMAP_AP_preferences(bpy.types.AddonPreferences):
@@ -213,7 +285,7 @@ class ROIFMAP_AP_preferences(bpy.types.AddonPreferences):
         self.layout.prop(self, "use_worker")
 
 
-CLASSES = (ROIFMAP_PG_target, ROIFMAP_PG_scene, ROIFMAP_PG_state, ROIFMAP_AP_preferences)
+CLASSES = (ROIFMAP_PG_target, ROIFMAP_PG_scene, ROIFMAP_PG_message, ROIFMAP_PG_state, ROIFMAP_AP_preferences)
 
 
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)

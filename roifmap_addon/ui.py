@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import bpy
 
-from . import mesh_io
+from . import api, mesh_io
+
+MAX_WARNINGS = 8  # the panel shows the first few warnings of the last run; the Info log has them all
 
 
 class ROIFMAP_UL_targets(bpy.types.UIList):
@@ -15,6 +19,27 @@ class ROIFMAP_UL_targets(bpy.types.UIList):
         record = item.object.get(mesh_io.RUN_KEY)
         layout.prop(item, "object", text="", emboss=False, icon="MESH_DATA")
         layout.label(text="", icon="CHECKMARK" if record else "BLANK1")
+
+
+def _wrap(context, text: str) -> list[str]:
+    """`text` in lines that fit the sidebar's width (labels do not wrap themselves; 60 characters headless)."""
+    region = getattr(context, "region", None)
+    width = 60
+    if region is not None and region.width > 0:
+        width = max(20, int(region.width / (7 * context.preferences.system.ui_scale)))
+    return textwrap.wrap(text, width, break_long_words=False, break_on_hyphens=False) or [""]
+
+
+def _draw_messages(layout, context, state) -> None:
+    """The last run's summary and its warnings (failed targets first), wrapped."""
+    box = layout.box()
+    for k, line in enumerate(_wrap(context, state.last_report)):
+        box.label(text=line, icon=("INFO" if state.last_ok else "ERROR") if k == 0 else "BLANK1")
+    for message in list(state.last_warnings)[:MAX_WARNINGS]:
+        for k, line in enumerate(_wrap(context, message.text)):
+            box.label(text=line, icon="ERROR" if k == 0 else "BLANK1")
+    if len(state.last_warnings) > MAX_WARNINGS:
+        box.label(text=f"{len(state.last_warnings) - MAX_WARNINGS} more warnings in the Info log", icon="BLANK1")
 
 
 class _Panel:
@@ -40,11 +65,13 @@ class ROIFMAP_PT_main(_Panel, bpy.types.Panel):
             box.label(text=f"{count} ROI faces on {ref.name}" if count else "No ROI stored yet")
             if ref.mode == "EDIT":
                 box.label(text=f"{int(mesh_io.selected_faces(ref).sum())} faces selected")
+        box.operator("roifmap.set_roi_from_selection", text="Set from Selected Faces")
         row = box.row(align=True)
-        row.operator("roifmap.set_roi_from_selection", text="Set from Selected Faces")
         row.operator("roifmap.select_roi", text="Select ROI")
+        row.operator("roifmap.clear_roi", text="Clear ROI", icon="X")
         row = box.row(align=True)
         row.prop(props, "roi_vertex_group", text="")
+        row.prop(props, "roi_vertex_group_threshold", text="")
         row.operator("roifmap.set_roi_from_vertex_group", text="From Group")
 
         layout.label(text="Targets")
@@ -65,7 +92,7 @@ class ROIFMAP_PT_main(_Panel, bpy.types.Panel):
         else:
             layout.operator("roifmap.refine_and_transfer", icon="PLAY")
         if state.last_report:
-            layout.label(text=state.last_report, icon="INFO")
+            _draw_messages(layout, context, state)
         layout.operator("roifmap.clear_results", icon="TRASH")
 
 
@@ -75,28 +102,28 @@ class ROIFMAP_PT_parameters(_Panel, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
+        # plain words here; each tooltip gives the paper's symbol
         props = context.scene.roifmap
         col = self.layout.column()
-        col.prop(props, "roi_transfer")
-        row = col.row(align=True)
-        row.prop(props, "cclb_k")
-        row.prop(props, "cclb_m")
-        row = col.row(align=True)
-        row.prop(props, "lmh_k")
-        row.prop(props, "lmh_m")
-        col.prop(props, "lmh_mode")
-        row = col.row(align=True)
-        mu = row.row(align=True)
-        mu.enabled = props.lmh_mode != "auto"  # "auto" searches mu per shape
-        mu.prop(props, "lmh_mu")
-        row.prop(props, "lmh_eta")
+        col.label(text="Pairwise maps")
+        col.prop(props, "fit_k")
+        col.prop(props, "zoomout_k_final")
         if props.partial:
             col.prop(props, "partial_refine")
             if props.partial_refine == "spectral":
                 col.prop(props, "partial_iters")
-        row = col.row(align=True)
-        row.prop(props, "fit_k")
-        row.prop(props, "zoomout_k_final")
+        col.label(text="Groupwise refinement")
+        col.prop(props, "cclb_k")
+        col.prop(props, "cclb_m")
+        col.label(text="Region of interest")
+        col.prop(props, "roi_transfer")
+        col.prop(props, "lmh_k")
+        col.prop(props, "lmh_m")
+        col.prop(props, "lmh_mode")
+        mu = col.row()
+        mu.enabled = props.lmh_mode != "auto"  # "auto" searches mu per shape
+        mu.prop(props, "lmh_mu")
+        col.prop(props, "lmh_eta")
 
 
 class ROIFMAP_PT_outputs(_Panel, bpy.types.Panel):
@@ -131,10 +158,19 @@ class ROIFMAP_PT_qa(_Panel, bpy.types.Panel):
     bl_label = "Visual QA"
     bl_parent_id = "ROIFMAP_PT_main"
 
-    def draw(self, _context):
+    def draw(self, context):
+        # a button stays pressed while its colours are shown; pressing it again puts the previous view back
+        props = context.scene.roifmap
+        shown = context.window_manager.roifmap_state.shown_color
+        if shown and not api.showing([props.reference, *props.target_objects()], shown):
+            shown = ""  # the view was changed since by hand: pressing shows the colours again
         row = self.layout.row(align=True)
-        row.operator("roifmap.show_colormap", text="Show Colormap").which = "COLORMAP"
-        row.operator("roifmap.show_colormap", text="Show ROI").which = "ROI"
+        for which, name, text in (
+            ("COLORMAP", props.out_color, "Show Colormap"),
+            ("ROI", props.out_roi_color, "Show ROI"),
+        ):
+            button = row.operator("roifmap.show_colormap", text=text, depress=bool(shown) and shown == name)
+            button.which = which
         self.layout.operator("roifmap.contact_sheet", icon="RENDER_STILL")
 
 

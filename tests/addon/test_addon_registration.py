@@ -138,3 +138,84 @@ def test_the_panel_shows_a_progress_bar_while_running(bpy, addon, scene):
     assert ("progress", pytest.approx(0.4)) in log
     assert ("operator", "roifmap.refine_and_transfer") not in log
     state.running = False
+
+
+# the paper's symbol of each Advanced parameter, which its tooltip gives while the panel shows plain words
+PAPER_SYMBOLS = {
+    "cclb_k": "K",
+    "cclb_m": "M",
+    "lmh_k": "K'",
+    "lmh_m": "M'",
+    "lmh_mode": "μ, η",
+    "lmh_mu": "μ",
+    "lmh_eta": "η",
+    "partial_iters": "n_ZM",
+}
+
+
+def test_advanced_parameters_read_in_plain_words_with_the_papers_symbol_in_the_tooltip(bpy, addon):
+    rna = bpy.context.scene.roifmap.bl_rna.properties
+    drawn = {"fit_k", "zoomout_k_final", "roi_transfer", *PAPER_SYMBOLS}
+    for name in drawn:
+        label, tooltip = rna[name].name, rna[name].description
+        words = label.split()
+        assert len(label) >= 6 and all(w.isascii() and w.isalpha() for w in words), f"{name}: {label!r}"
+        assert len(tooltip) > len(label), f"{name} has no tooltip beyond its label"
+        if name in PAPER_SYMBOLS:
+            assert tooltip.endswith(f"Paper: {PAPER_SYMBOLS[name]}") or f"Paper: {PAPER_SYMBOLS[name]} " in tooltip, (
+                name,
+                tooltip,
+            )
+    labels = [rna[name].name for name in drawn]
+    assert len(set(labels)) == len(labels)
+
+
+def test_the_panel_has_clear_roi_and_the_vertex_group_threshold(bpy, addon, scene):
+    log = _draw_all(bpy, addon)
+    assert ("operator", "roifmap.clear_roi") in log
+    assert ("prop", "roi_vertex_group_threshold") in log
+    assert bpy.context.scene.roifmap.roi_vertex_group_threshold == 0.5  # api.set_roi_from_vertex_group's default
+
+
+def _panel_text(bpy, addon) -> str:
+    """The labels the panels draw, joined, with the wrapping undone."""
+    return " ".join(text for kind, text in _draw_all(bpy, addon) if kind == "label")
+
+
+def test_the_panel_shows_the_warnings_of_the_last_run(bpy, addon, scene):
+    state = bpy.context.window_manager.roifmap_state
+    reference, targets = scene
+    reference.vertex_groups.new(name="left")
+    props = bpy.context.scene.roifmap
+    props.transfer_source = "left"
+    # no run yet: the transfer fails on every target, which the Info log and now the panel say
+    with pytest.raises(RuntimeError):
+        bpy.ops.roifmap.transfer_attribute()
+    assert not state.last_ok
+    assert [w.text for w in state.last_warnings] == [
+        f"{t.name}: no roifmap run with reference reference; run Refine and transfer first" for t in targets
+    ]
+    text = _panel_text(bpy, addon)
+    assert state.last_report in text
+    assert all(w.text in text for w in state.last_warnings)
+
+    # a refused run replaces the last report: the panel never shows an older run's outcome as the latest
+    props.reference.data.attributes.remove(props.reference.data.attributes["roifmap_roi_faces"])
+    with pytest.raises(RuntimeError, match="has no ROI"):
+        bpy.ops.roifmap.refine_and_transfer()
+    assert not state.last_ok and not len(state.last_warnings)
+    assert state.last_report.startswith("reference has no ROI")
+    assert state.last_report in _panel_text(bpy, addon)
+
+
+def test_the_panel_lists_a_few_warnings_and_points_to_the_info_log_for_more(bpy, addon, scene):
+    state = bpy.context.window_manager.roifmap_state
+    state.last_report, state.last_ok = "roifmap (reference): written: reference", True
+    state.last_warnings.clear()
+    for k in range(20):
+        state.last_warnings.add().text = f"warning {k}"
+    text = _panel_text(bpy, addon)
+    assert "warning 0" in text and "warning 19" not in text
+    assert "more warnings in the Info log" in text
+    state.last_report = ""
+    state.last_warnings.clear()

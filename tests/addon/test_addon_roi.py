@@ -3,7 +3,7 @@ shown back by Select ROI; or made from a vertex group; bad requests leave the st
 
 import numpy as np
 import pytest
-from addon_helpers import add_mesh
+from addon_helpers import add_mesh, group_weights
 
 pytestmark = pytest.mark.bpy
 
@@ -196,3 +196,26 @@ def test_object_mode_refuses_a_selection_of_every_face(bpy, api):
     monkey.data.polygons.foreach_set("select", chosen)
     bpy.ops.roifmap.set_roi_from_selection()
     np.testing.assert_array_equal(_stored(monkey), np.flatnonzero(chosen))
+
+
+def test_the_panels_threshold_decides_which_faces_of_the_group_join_the_roi(bpy, api, reference, collection):
+    ref = collection.shapes[0]
+    rng = np.random.default_rng(0)
+    weights = np.where(ref.vertices[:, 1] > 0.4, rng.uniform(0.0, 1.0, len(ref.vertices)), 0.0)
+    group = reference.vertex_groups.new(name="soft")
+    for v in np.flatnonzero(weights > 0):
+        group.add([int(v)], float(weights[v]), "REPLACE")
+    props = bpy.context.scene.roifmap
+    props.roi_vertex_group = "soft"
+    stored = {}
+    for threshold in (0.2, 0.5, 0.8):
+        props.roi_vertex_group_threshold = threshold
+        bpy.ops.roifmap.set_roi_from_vertex_group()
+        stored[threshold] = _stored(reference)
+        # a face joins when every one of its vertices has at least the threshold's weight (both as Blender keeps
+        # them, in float32)
+        kept, cut = group_weights(reference, "soft"), props.roi_vertex_group_threshold
+        np.testing.assert_array_equal(stored[threshold], np.flatnonzero((kept[ref.faces] >= cut).all(axis=1)))
+        assert api.set_roi_from_vertex_group(reference, "soft", cut) == len(stored[threshold])
+    assert len(stored[0.2]) > len(stored[0.5]) > len(stored[0.8]) > 0
+    assert set(stored[0.5]) <= set(stored[0.2]) and set(stored[0.8]) <= set(stored[0.5])

@@ -1,0 +1,183 @@
+"""Preparing a run: prepare(reference, targets, ...) checks the input and reads every mesh into a Job (names,
+session ids and arrays, no Blender references, so it stays valid across undo while a worker runs). Touches nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from .. import core
+from . import mesh_io, results
+from .options import OutputOptions, make_settings
+from .report import RoifmapError, require_mesh
+
+
+@dataclass
+class Job:
+    """Everything a run needs, read from Blender once: no Blender references, so it survives undo.
+
+    names, uids, n_vertices : per shape, shape 0 the reference; uids are Object.session_uid
+    shapes : (vertices (N_i, 3) world space, triangles (T_i, 3)) per shape
+    roi_triangles : (R,) triangle ids on the reference; roi_vertices : (N_0,) bool, vertices of the ROI faces
+    reference_colors : (N_0, 4) float32, the colormap the targets receive
+    failed : targets left out before the run, name -> reason (their data are untouched, unless they share the
+             mesh of a shape that is refined)
+    cleaned : shape name -> the core's notes on what it cleans on that mesh before matching (core.mesh.clean_mesh);
+              shapes with nothing to clean are absent
+    """
+
+    names: list[str]
+    uids: list[int]
+    n_vertices: list[int]
+    shapes: list[tuple[np.ndarray, np.ndarray]]
+    roi_triangles: np.ndarray
+    roi_vertices: np.ndarray
+    reference_colors: np.ndarray
+    settings: object
+    partial: bool
+    outputs: OutputOptions
+    failed: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    cleaned: dict[str, list[str]] = field(default_factory=dict)
+
+
+def clashes(obj, outputs: OutputOptions) -> list[str]:
+    """Why each output of `outputs` may not be written on `obj` (empty: all may)."""
+    found = (mesh_io.clash(obj, kind, name, overwrite=outputs.overwrite) for kind, name in outputs.entries())
+    return [reason for reason in found if reason]
+
+
+def prepare(reference, targets, *, settings=None, partial: bool = False, outputs: OutputOptions | None = None) -> Job:
+    """Check the input and read the geometry; changes nothing. RoifmapError on bad input.
+
+    The geometry is each object's base mesh (Edit Mode changes included), never the modifier result: the outputs
+    live on the base mesh's vertices; the report says when modifiers change the vertex count or move the vertices.
+    Targets whose output names are taken by data roifmap did not create, targets sharing their mesh with the
+    reference or an earlier target (linked duplicates: one mesh, refined once), and targets the core cannot use
+    even cleaned (core.mesh.clean_mesh refuses them) are left out (Job.failed) so the rest can run; the run is
+    refused when none is left. Cleanable defects (duplicate and loose vertices, degenerate faces, extra islands)
+    are cleaned by the core on a copy, as in core.refine_collection, and reported once per object (Job.cleaned).
+    """
+    outputs = outputs or OutputOptions()
+    outputs.check()
+    require_mesh(reference, "reference")
+    targets = list(targets)
+    if not targets:
+        raise RoifmapError("no target meshes: add the meshes to refine against the reference")
+    seen = set()
+    for obj in targets:
+        if obj is None:
+            raise RoifmapError("a target slot is empty; remove it or pick a mesh")
+        if obj.type != "MESH":
+            raise RoifmapError(f"target {obj.name} is a {obj.type.lower()} object, not a mesh")
+        if obj == reference:
+            raise RoifmapError(f"{obj.name} is the reference; it cannot also be a target")
+        if obj.name in seen:
+            raise RoifmapError(f"{obj.name} is listed twice among the targets")
+        seen.add(obj.name)
+    for obj in [reference, *targets]:
+        if obj.mode == "EDIT":  # Edit Mode changes reach the mesh only when flushed (notes §8.1)
+            obj.update_from_editmode()
+    if len(reference.data.polygons) == 0:  # a target without faces is left out below, with the core's reason
+        raise RoifmapError(f"{reference.name} has no faces")
+    roi_flags = mesh_io.read_roi(reference)
+    if roi_flags is None or not roi_flags.any():
+        raise RoifmapError(
+            f"{reference.name} has no ROI: select faces in Edit Mode and press Set ROI from selected faces, "
+            "or set it from a vertex group"
+        )
+    settings = make_settings(settings)
+
+    warnings, failed = [], {}
+    kept = []
+    first_user = {reference.data.session_uid: f"the reference {reference.name}"}
+    for obj in targets:
+        if (user := first_user.get(obj.data.session_uid)) is not None:
+            failed[obj.name] = (
+                f"it shares the mesh '{obj.data.name}' with {user}, and outputs live on the mesh, so it is refined "
+                "once (make it single-user to refine it on its own: Object > Relations > Make Single User)"
+            )
+        elif reasons := clashes(obj, outputs):
+            failed[obj.name] = "; ".join(reasons) + " (choose other output names, or allow overwriting)"
+        else:
+            first_user[obj.data.session_uid] = obj.name
+            kept.append(obj)
+    if outputs.write_reference:
+        if reasons := clashes(reference, outputs):
+            raise RoifmapError(f"{reference.name}: " + "; ".join(reasons))
+    if not kept:
+        raise RoifmapError("no target can be written: " + "; ".join(f"{n}: {r}" for n, r in failed.items()))
+    shapes, tri_polys, cleaned = [], [], {}
+    for obj in [reference, *list(kept)]:
+        vertices, triangles, tri_poly = mesh_io.mesh_arrays(obj)
+        try:
+            notes = _cleaning_notes(obj.name, vertices, triangles, settings, partial and obj != reference)
+        except core.MeshError as exc:
+            if obj == reference:
+                raise RoifmapError(str(exc)) from exc
+            failed[obj.name] = str(exc).removeprefix(f"{obj.name}: ")
+            kept.remove(obj)
+            continue
+        if notes:
+            cleaned[obj.name] = notes
+        shapes.append((vertices, triangles))
+        tri_polys.append(tri_poly)
+    if not kept:
+        raise RoifmapError("no target can be refined: " + "; ".join(f"{n}: {r}" for n, r in failed.items()))
+    listed = {reference.name, *(obj.name for obj in targets)}
+    for obj in [reference, *kept]:
+        warnings += _mesh_warnings(obj, listed)
+
+    roi_triangles = np.flatnonzero(roi_flags[tri_polys[0]]).astype(np.int64)
+    roi_vertices = np.zeros(len(shapes[0][0]), dtype=bool)
+    roi_vertices[shapes[0][1][roi_triangles].ravel()] = True
+    objs = [reference, *kept]
+    return Job(
+        names=[o.name for o in objs],
+        uids=[o.session_uid for o in objs],
+        n_vertices=[len(o.data.vertices) for o in objs],
+        shapes=shapes,
+        roi_triangles=roi_triangles,
+        roi_vertices=roi_vertices,
+        reference_colors=results.coordinate_colors(mesh_io.local_vertices(reference)),
+        settings=settings,
+        partial=bool(partial),
+        outputs=outputs,
+        failed=failed,
+        warnings=warnings,
+        cleaned=cleaned,
+    )
+
+
+def _cleaning_notes(name: str, vertices: np.ndarray, triangles: np.ndarray, settings, part: bool) -> list[str]:
+    """What the core will clean on this shape before matching (core.mesh.clean_mesh, with the eigenpair count
+    core.refine_collection asks for): its notes, each starting with `name`; MeshError when the core cannot use
+    the mesh at all. The mesh itself is never changed: the core matches a cleaned copy and every vertex of the
+    mesh gets results (a dropped vertex those of its nearest kept vertex)."""
+    n_eigs = max(settings.partial_part_eigs if part else settings.n_eigs, settings.n_eigs)
+    return list(core.mesh.clean_mesh(vertices, triangles, name, n_eigs).notes)
+
+
+def _mesh_warnings(obj, listed: set[str]) -> list[str]:
+    """What the report says about the mesh of `obj`: shared with objects outside the run (names in `listed` are
+    reported by prepare), and modifiers, which the run ignores (it uses the base mesh, where outputs live)."""
+    warnings = []
+    others = [o.name for o in bpy.data.objects if o.data == obj.data and o.name not in listed]
+    if others:
+        warnings.append(f"{obj.name}: its mesh '{obj.data.name}' is also used by {', '.join(others)}, which change too")
+    modifiers, count, moved = mesh_io.modifier_effect(obj)
+    n = len(obj.data.vertices)
+    if count != n:
+        warnings.append(
+            f"{obj.name}: its modifiers ({', '.join(modifiers)}) make {count} vertices of the mesh's {n}; the run "
+            f"used the {n} vertices of the base mesh, without modifiers, and wrote the outputs there"
+        )
+    elif moved:
+        warnings.append(
+            f"{obj.name}: its modifiers ({', '.join(modifiers)}) move the vertices; the run used the undeformed "
+            "base mesh and wrote the outputs there (the modifiers carry them along)"
+        )
+    return warnings

@@ -1,0 +1,79 @@
+"""What a run is asked for: the names and write mode of its outputs and the stage they follow (OutputOptions), and
+the core's parameters (make_settings). No bpy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .. import core
+from . import results
+from .report import RoifmapError
+
+OUTPUT_STAGES = ("auto", "roi", "groupwise", "pairwise")
+
+
+@dataclass(frozen=True)
+class OutputOptions:
+    """Names of what a run writes on every shape, and how.
+
+    roi_group   : vertex group, the pointwise ROI (reference ROI vertices pulled back through the refined map)
+    roi_weight  : FLOAT point attribute, the functional ROI transfer in [0, 1]
+    color       : FLOAT_COLOR point attribute, the reference's normalised coordinates as RGB (made active)
+    roi_color   : FLOAT_COLOR point attribute, roi_weight as a grey-to-orange ramp (the contact sheet shows it)
+    match       : INT point attribute, the matched reference vertex
+    confidence  : FLOAT point attribute, round-trip agreement through the reference (results.round_trip_confidence)
+    write_mode  : REPLACE, ADD or MAX: how roi_group and roi_weight combine with roifmap's previous values
+    overwrite   : also write over same-named data that roifmap did not create; the user's original is put aside
+                  first (hidden) and clear_results puts it back
+    write_reference : write the same outputs on the reference (identity map), so all shapes compare side by side
+    stage       : whose vertex maps the outputs follow: "auto" (default: "roi" for full shapes, "pairwise" for
+                  partial scans), "roi" (the paper's method), "groupwise" or "pairwise". On partial scans the
+                  groupwise stages keep the near-exact extrinsic pairwise maps but do not yet improve on them
+                  (README, issue 11 notes), hence the automatic choice.
+    """
+
+    roi_group: str = "roifmap_roi"
+    roi_weight: str = "roifmap_roi_weight"
+    color: str = "roifmap_color"
+    roi_color: str = "roifmap_roi_color"
+    match: str = "roifmap_match"
+    confidence: str = "roifmap_confidence"
+    write_mode: str = "REPLACE"
+    overwrite: bool = False
+    write_reference: bool = True
+    stage: str = "auto"
+
+    def resolved_stage(self, partial: bool) -> str:
+        """The stage the outputs follow for a run on full shapes or on partial scans."""
+        if self.stage == "auto":
+            return "pairwise" if partial else "roi"
+        return self.stage
+
+    def entries(self) -> list[tuple[str, str]]:
+        """(kind, name) of every output: kind 'vgroup' or 'attr'."""
+        attrs = (self.roi_weight, self.color, self.roi_color, self.match, self.confidence)
+        return [("vgroup", self.roi_group)] + [("attr", name) for name in attrs]
+
+    def check(self) -> None:
+        names = [name for _, name in self.entries()]
+        if any(not name.strip() for name in names):
+            raise RoifmapError("every output needs a name")
+        if len(set(names)) != len(names):
+            raise RoifmapError(f"output names must differ from each other, got {names}")
+        if self.write_mode not in results.WRITE_MODES:
+            raise RoifmapError(f"write mode must be one of {results.WRITE_MODES}, got {self.write_mode!r}")
+        if self.stage not in OUTPUT_STAGES:
+            raise RoifmapError(f"the outputs' stage must be one of {OUTPUT_STAGES}, got {self.stage!r}")
+
+
+def make_settings(settings=None):
+    """core.Settings from None (paper defaults), a dict of field overrides, or a Settings."""
+    if settings is None:
+        return core.Settings()
+    if isinstance(settings, dict):
+        try:
+            return core.Settings(**settings)
+        except (TypeError, ValueError) as exc:
+            raise RoifmapError(f"settings: {exc}") from exc
+    return settings

@@ -1,0 +1,191 @@
+"""Writing a solved Job: apply() puts the outputs (OutputOptions) and the run record on every shape and keeps the
+arrays for last_result(); clear_results() removes what roifmap wrote and puts back the user's data it replaced.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+from dataclasses import asdict, dataclass
+
+import bpy
+import numpy as np
+
+from .. import core
+from . import mesh_io, results, worker
+from .job import Job, clashes
+from .report import RoifmapError, RunReport, TargetReport
+
+
+@dataclass
+class RunResult:
+    """The arrays of the last run (worker.solve's layout), for scripts that want every stage's maps."""
+
+    names: list[str]
+    arrays: dict
+
+    def vertex_map(self, i: int, j: int, stage: str = "roi") -> np.ndarray:
+        """(N_i,) vertex ids on shape j; one of i, j must be 0 (the reference)."""
+        if j == 0 and i > 0:
+            return self.arrays[f"map_i0_{stage}_{i}"]
+        if i == 0 and j > 0:
+            return self.arrays[f"map_0i_{stage}_{j}"]
+        raise RoifmapError(f"vertex maps are kept between the reference and a target, not ({i}, {j})")
+
+
+_LAST: RunResult | None = None
+
+
+def last_result() -> RunResult | None:
+    """The RunResult of the latest run applied in this session (None before any)."""
+    return _LAST
+
+
+def read_run_record(obj) -> dict | None:
+    """The record of the latest run that wrote on `obj` (its obj[mesh_io.RUN_KEY], written by apply), or None."""
+    raw = obj.get(mesh_io.RUN_KEY)
+    return json.loads(raw) if isinstance(raw, str) else None
+
+
+def _find_object(uid: int, name: str):
+    obj = bpy.data.objects.get(name)
+    if obj is not None and obj.session_uid == uid:
+        return obj
+    return next((o for o in bpy.data.objects if o.session_uid == uid), None)
+
+
+def _shape_outputs(job: Job, arrays: dict, i: int) -> dict:
+    """The per-vertex outputs of shape i (0: the reference, identity map)."""
+    vertices = job.shapes[i][0]
+    if i == 0:
+        roi = job.roi_vertices.astype(np.float64)
+        return {
+            "roi_group": roi,
+            "roi_weight": roi,
+            "color": job.reference_colors,
+            "roi_color": results.roi_colors(roi),
+            "match": np.arange(len(vertices), dtype=np.int32),
+            "confidence": np.ones(len(vertices), dtype=np.float32),
+        }
+    stage = job.outputs.resolved_stage(job.partial)
+    m_i0 = arrays[f"map_i0_{stage}_{i}"]
+    m_0i = arrays[f"map_0i_{stage}_{i}"]
+    roi_function = arrays[f"roi_function_{i}"]
+    area = results.triangle_area(vertices, job.shapes[i][1])
+    return {
+        "roi_group": job.roi_vertices[m_i0].astype(np.float64),
+        "roi_weight": np.clip(roi_function, 0.0, 1.0),
+        "color": job.reference_colors[m_i0],
+        "roi_color": results.roi_colors(roi_function),
+        "match": m_i0.astype(np.int32),
+        "confidence": results.round_trip_confidence(vertices, area, m_i0, m_0i, arrays.get(f"covered_{i}")),
+    }
+
+
+def _write_shape(obj, values: dict, job: Job) -> list[str]:
+    o = job.outputs
+    mode = o.write_mode
+    mesh_io.write_vertex_group(obj, o.roi_group, values["roi_group"], mode)
+    old_weight = mesh_io.read_point_attribute(obj, o.roi_weight) if mode != "REPLACE" else None
+    weight = results.combine(None if old_weight is None else old_weight[1][:, 0], values["roi_weight"], mode)
+    mesh_io.write_point_attribute(obj, o.roi_weight, "FLOAT", weight)
+    mesh_io.write_point_attribute(obj, o.color, "FLOAT_COLOR", values["color"])
+    mesh_io.write_point_attribute(obj, o.roi_color, "FLOAT_COLOR", values["roi_color"])
+    mesh_io.write_point_attribute(obj, o.match, "INT", values["match"])
+    mesh_io.write_point_attribute(obj, o.confidence, "FLOAT", values["confidence"])
+    mesh_io.set_active_color(obj, o.color)
+    obj.data.update()
+    return [name for _, name in o.entries()]
+
+
+def _run_record(job: Job, i: int, diagnostics: dict) -> str:
+    shapes = diagnostics.get("shapes") or []
+    return json.dumps(
+        {
+            "role": "reference" if i == 0 else "target",
+            "reference": job.names[0],
+            "shapes": job.names,
+            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "core_version": core.__version__,
+            "partial": job.partial,
+            "roi_faces_triangles": int(len(job.roi_triangles)),
+            "settings": worker.settings_to_dict(job.settings),
+            "outputs": asdict(job.outputs),
+            "stage_used": job.outputs.resolved_stage(job.partial),
+            "core_timings": diagnostics.get("timings", {}),
+            "shape_diagnostics": shapes[i] if i < len(shapes) else {},
+        },
+        default=str,
+    )
+
+
+def _cleaning_line(name: str, notes: list[str]) -> str:
+    """One report line for the cleaning `notes` of shape `name` (the core's, each starting with the name)."""
+    parts = [note.removeprefix(f"{name}: ") for note in notes]
+    return (
+        f"{name}: cleaned for matching (on a copy: the mesh is unchanged and every vertex gets outputs): "
+        + "; ".join(parts)
+    )
+
+
+def apply(job: Job, arrays: dict, *, seconds: float = 0.0) -> RunReport:
+    """Write the outputs of a solved job on every shape still present and unchanged; one report line each.
+
+    Objects are found again by session id (they may have been renamed, or the scene undone, while a worker ran);
+    the mode and active object are restored afterwards.
+    """
+    global _LAST
+    diagnostics = json.loads(str(arrays["diagnostics"])) if "diagnostics" in arrays else {}
+    reported = {note for notes in job.cleaned.values() for note in notes}  # once, in the line of their object
+    core_failed = diagnostics.get("failed", {})
+    report = RunReport(
+        reference=job.names[0],
+        targets=[TargetReport(name, "failed", reason) for name, reason in job.failed.items()],
+        warnings=list(job.warnings) + [str(w) for w in diagnostics.get("warnings", []) if str(w) not in reported],
+        diagnostics=diagnostics,
+        seconds=seconds,
+    )
+    indices = range(len(job.names)) if job.outputs.write_reference else range(1, len(job.names))
+    with mesh_io.object_mode():
+        for i in indices:
+            name = job.names[i]
+            entry = TargetReport(name, "failed", n_vertices=job.n_vertices[i])
+            obj = _find_object(job.uids[i], name)
+            if obj is None or obj.type != "MESH":
+                entry.reason = "the object was removed during the run"
+            elif len(obj.data.vertices) != job.n_vertices[i]:
+                entry.reason = f"its mesh changed during the run ({job.n_vertices[i]} -> {len(obj.data.vertices)})"
+            elif reasons := clashes(obj, job.outputs):
+                entry.reason = "; ".join(reasons)
+            elif i > 0 and f"map_i0_roi_{i}" not in arrays:
+                entry.reason = core_failed.get(name, "the core could not refine it (see the warnings)")
+            else:
+                values = _shape_outputs(job, arrays, i)
+                entry.outputs = _write_shape(obj, values, job)
+                obj[mesh_io.RUN_KEY] = _run_record(job, i, diagnostics)
+                entry.status = "written"
+                if name in job.cleaned:
+                    entry.warnings.append(_cleaning_line(name, job.cleaned[name]))
+                entry.roi_vertices = int((values["roi_group"] > 0).sum())
+                if i > 0 and entry.roi_vertices == 0:
+                    entry.warnings.append(f"{name}: no vertex maps into the ROI (cut away on this scan?)")
+            if i == 0:
+                report.reference = obj.name if obj is not None else name
+            report.targets.append(entry)
+    if not job.outputs.write_reference and job.names[0] in job.cleaned:
+        report.warnings.append(_cleaning_line(job.names[0], job.cleaned[job.names[0]]))
+    _LAST = RunResult(names=list(job.names), arrays=arrays)
+    return report
+
+
+def clear_results(objects) -> dict[str, dict[str, list[str]]]:
+    """Remove what roifmap created on `objects` (its vertex groups, attributes and run record; not the stored
+    ROI) and put back the user's same-named data that a run with ``overwrite`` replaced, as it was before that
+    run (mesh_io.remove_owned). Returns object name -> {"removed": names, "restored": names}."""
+    out = {}
+    with mesh_io.object_mode():
+        for obj in objects:
+            if obj is not None and obj.type == "MESH":
+                removed, restored = mesh_io.remove_owned(obj)
+                out[obj.name] = {"removed": removed, "restored": restored}
+    return out
