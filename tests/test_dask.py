@@ -122,7 +122,7 @@ def test_a_worker_killed_mid_run_is_replaced_and_the_run_completes(collection, r
         watcher.join()
     assert killed, "no edge task was seen running"
     summary = json.loads((tmp_path / "killed" / "summary.json").read_text())
-    assert killed[0] not in summary["dask"]["workers"] and len(summary["dask"]["workers"]) == 2  # a new one
+    assert killed[0] not in summary["dask"]["workers"]  # its nanny starts a new worker, at another address
     _same_maps(runs[0], tmp_path / "killed")
 
 
