@@ -6,10 +6,12 @@ A run has three steps, which :func:`refine_and_transfer` chains for scripts:
                                             same in a worker process through :class:`WorkerRun`)  (solver.py)
   apply(job, arrays) -> RunReport           write the outputs of every target, restore the mode   (writing.py)
 Other entry points: set_roi_from_selection / set_roi_from_vertex_group / roi_faces / select_roi / clear_roi
-(roi.py), transfer_attribute (transfer.py: carry any vertex group or point attribute of the reference through the
-refined maps), clear_results and last_result (writing.py), show_colormap (with view_state, restore_view and
-showing, which put back what it changed) and contact_sheet (qa.py); the outputs' names and the core's settings in
-options.py, RoifmapError and the reports in report.py.
+(roi.py), transfer_attribute (transfer.py: carry any vertex group, point attribute or face data of the reference
+through the refined maps, interpolated through the point maps, Replace / Add / Max / Mix), export_maps, load_maps and
+loaded_maps (maps_io.py: the command line's maps.npz, out and in, to drive transfer_attribute), clear_results and
+last_result (writing.py), show_colormap (with view_state, restore_view and showing, which put back what it changed)
+and contact_sheet (qa.py); the outputs' names and the core's settings in options.py, RoifmapError and the reports in
+report.py.
 
 This module only gathers those names, so that ``from roifmap_addon import api`` is the one import scripts need.
 Objects are named in every message. A Job holds names and session ids, never Blender objects, so it stays
@@ -24,6 +26,7 @@ import time
 from .. import core
 from . import worker
 from .job import Job, prepare
+from .maps_io import LoadedMaps, MapLink, export_maps, forget_loaded_maps, load_maps, loaded_maps
 from .options import OUTPUT_STAGES, OutputOptions, make_settings
 from .qa import contact_sheet, restore_view, show_colormap, showing, view_state
 from .report import RoifmapError, RunReport, TargetReport
@@ -37,6 +40,8 @@ __all__ = [
     "OUTPUT_STAGES",
     "ROOT_PACKAGE",
     "Job",
+    "LoadedMaps",
+    "MapLink",
     "OutputOptions",
     "RoifmapError",
     "RunReport",
@@ -48,6 +53,10 @@ __all__ = [
     "clear_results",
     "clear_roi",
     "contact_sheet",
+    "export_maps",
+    "forget_loaded_maps",
+    "load_maps",
+    "loaded_maps",
     "core",  # the core package (core.Cancelled, core.Settings) for scripts that have only api
     "last_result",
     "make_settings",

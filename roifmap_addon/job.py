@@ -27,6 +27,7 @@ class Job:
              mesh of a shape that is refined)
     cleaned : shape name -> the core's notes on what it cleans on that mesh before matching (core.mesh.clean_mesh);
               shapes with nothing to clean are absent
+    reference_triangle_face : (T_0,) the reference polygon each of its triangles (shapes[0][1]) comes from
     """
 
     names: list[str]
@@ -42,6 +43,7 @@ class Job:
     failed: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     cleaned: dict[str, list[str]] = field(default_factory=dict)
+    reference_triangle_face: np.ndarray | None = None  # (T_0,) the polygon of each reference triangle
 
 
 def clashes(obj, outputs: OutputOptions) -> list[str]:
@@ -149,6 +151,7 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
         failed=failed,
         warnings=warnings,
         cleaned=cleaned,
+        reference_triangle_face=tri_polys[0],
     )
 
 

@@ -373,21 +373,59 @@ def read_point_attribute(obj, name: str) -> tuple[str, np.ndarray] | None:
 def write_point_attribute(obj, name: str, data_type: str, values: np.ndarray) -> None:
     """Write (N,) or (N, width) `values` to POINT attribute `name` of type `data_type` (recreated when its type or
     domain differ). Object Mode only."""
+    write_attribute(obj, name, data_type, values, "POINT")
+
+
+def write_attribute(obj, name: str, data_type: str, values: np.ndarray, domain: str) -> None:
+    """Write `values` (one row per element of `domain`, POINT or FACE) to attribute `name` of type `data_type`
+    (recreated when its type or domain differ). The user's same-named attribute is put aside first, to restore
+    (callers check mesh_io.clash before). Object Mode only."""
     me = obj.data
     attr = me.attributes.get(name)
     if attr is not None and f"attr:{name}" not in owned(me):  # the user's: put it aside, to restore
         _keep_attribute(me, attr)
         attr = None
-    if attr is not None and (attr.data_type != data_type or attr.domain != "POINT"):
+    if attr is not None and (attr.data_type != data_type or attr.domain != domain):
         me.attributes.remove(attr)
         attr = None
     if attr is None:
-        attr = me.attributes.new(name, data_type, "POINT")
+        attr = me.attributes.new(name, data_type, domain)
         if attr is None:  # Blender returns None when a vertex group has the name (clash() rules this out)
             raise ValueError(f"{obj.name}: Blender refused to create attribute '{name}'")
     key, _, dtype = ATTRIBUTE_LAYOUT[data_type]
     attr.data.foreach_set(key, np.ascontiguousarray(values, dtype=dtype).ravel())
     _claim(me, "attr", name)
+
+
+FACE_SETS = ".sculpt_face_set"  # where Blender keeps sculpt face sets (an INT FACE attribute)
+FACE_TYPES = ("INT", "INT8", "BOOLEAN")  # face data a transfer carries (by majority of the matched faces)
+
+
+def face_source_name(name: str) -> str:
+    """The attribute behind a face-data name: 'face_sets' (or 'Face Sets') means Blender's face sets."""
+    return FACE_SETS if name.lower().replace(" ", "_") in ("face_sets", "face_set") else name
+
+
+def read_face_attribute(obj, name: str) -> tuple[str, np.ndarray] | None:
+    """(data_type, (P,) values) of FACE attribute `name` ('material_index' gives all 0 when the mesh has none:
+    every face uses the first material), or None if absent; ValueError for a FACE attribute of another type."""
+    me = obj.data
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()
+    attr = me.attributes.get(name)
+    if attr is None or attr.domain != "FACE":
+        if name == "material_index" and attr is None:
+            return "INT", np.zeros(len(me.polygons), dtype=np.int32)
+        return None
+    if attr.data_type not in FACE_TYPES:
+        raise ValueError(
+            f"{obj.name}: face attribute '{name}' has type {attr.data_type}; face data transfer as integers or "
+            "booleans (the value of most matched faces)"
+        )
+    _, _, dtype = ATTRIBUTE_LAYOUT[attr.data_type]
+    values = np.empty(len(me.polygons), dtype=dtype)
+    attr.data.foreach_get("value", values)
+    return attr.data_type, values
 
 
 def set_active_color(obj, name: str) -> bool:

@@ -381,7 +381,8 @@ class ROIFMAP_OT_clear_results(bpy.types.Operator):
 
 
 class ROIFMAP_OT_transfer_attribute(bpy.types.Operator):
-    """Carry a vertex group or point attribute of the reference to the targets through the refined maps"""
+    """Carry a vertex group, point attribute or face data of the reference to the targets through the maps of
+    their last run or of a loaded maps file, interpolated through the point maps"""
 
     bl_idname = "roifmap.transfer_attribute"
     bl_label = "Transfer to Targets"
@@ -390,20 +391,78 @@ class ROIFMAP_OT_transfer_attribute(bpy.types.Operator):
     def execute(self, context):
         props = _props(context)
         if not props.transfer_source:
-            self.report({"ERROR"}, "Choose a vertex group or point attribute of the reference")
+            self.report({"ERROR"}, "Choose a vertex group, point attribute or face data of the reference")
             return {"CANCELLED"}
+        maps = None
+        if props.transfer_maps == "FILE":
+            maps = api.loaded_maps()
+            if maps is None:
+                return _refused(self, "No maps file loaded: press Load Maps, or transfer with the maps of the last run")
         try:
             report = api.transfer_attribute(
                 props.reference,
                 props.target_objects(),
                 props.transfer_source,
                 output=props.transfer_output or None,
-                mode=props.write_mode,
+                mode=props.transfer_mode,
+                factor=props.transfer_factor,
+                interpolate=props.transfer_interpolate,
                 overwrite=props.overwrite,
+                maps=maps,
             )
         except api.RoifmapError as exc:
             return _refused(self, str(exc))
         return _report_run(self, report)
+
+
+class ROIFMAP_OT_export_maps(bpy.types.Operator):
+    """Write the maps of the last run to a maps.npz file, in the format of the command line (python -m core)"""
+
+    bl_idname = "roifmap.export_maps"
+    bl_label = "Export Maps"
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="//maps.npz")
+    filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        try:
+            path = api.export_maps(self.filepath)
+        except api.RoifmapError as exc:
+            return _refused(self, str(exc))
+        self.report({"INFO"}, f"roifmap: maps written to {path}")
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_load_maps(bpy.types.Operator):
+    """Load a maps.npz file (exported here or written by python -m core) for the reference and the targets, in
+    their order, to drive Transfer More"""
+
+    bl_idname = "roifmap.load_maps"
+    bl_label = "Load Maps"
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="//maps.npz")
+    filter_glob: StringProperty(default="*.npz", options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        props = _props(context)
+        try:
+            maps = api.load_maps(self.filepath, props.reference, props.target_objects())
+        except api.RoifmapError as exc:
+            return _refused(self, str(exc))
+        props.transfer_maps = "FILE"
+        for warning in maps.warnings:
+            self.report({"WARNING"}, warning)
+        self.report({"INFO"}, maps.summary())
+        _remember(maps.summary(), True, maps.warnings)
+        return {"FINISHED"}
 
 
 class ROIFMAP_OT_show_colormap(bpy.types.Operator):
@@ -477,6 +536,8 @@ CLASSES = (
     ROIFMAP_OT_refine_and_transfer,
     ROIFMAP_OT_clear_results,
     ROIFMAP_OT_transfer_attribute,
+    ROIFMAP_OT_export_maps,
+    ROIFMAP_OT_load_maps,
     ROIFMAP_OT_show_colormap,
     ROIFMAP_OT_contact_sheet,
 )

@@ -23,6 +23,10 @@ class OutputOptions:
     roi_color   : FLOAT_COLOR point attribute, roi_weight as a grey-to-orange ramp (the contact sheet shows it)
     match       : INT point attribute, the matched reference vertex
     confidence  : FLOAT point attribute, round-trip agreement through the reference (results.round_trip_confidence)
+    point_face  : INT point attribute, the precise point map to the reference: the reference triangle (an index of
+                  its loop triangles, as the run triangulated it: mesh_io.mesh_arrays) each vertex maps into
+    point_bary  : FLOAT_VECTOR point attribute, the barycentric weights of that triangle's three corners (Transfer
+                  More interpolates through them)
     write_mode  : REPLACE, ADD or MAX: how roi_group and roi_weight combine with roifmap's previous values
     overwrite   : also write over same-named data that roifmap did not create; the user's original is put aside
                   first (hidden) and clear_results puts it back
@@ -39,6 +43,8 @@ class OutputOptions:
     roi_color: str = "roifmap_roi_color"
     match: str = "roifmap_match"
     confidence: str = "roifmap_confidence"
+    point_face: str = "roifmap_point_face"
+    point_bary: str = "roifmap_point_bary"
     write_mode: str = "REPLACE"
     overwrite: bool = False
     write_reference: bool = True
@@ -52,7 +58,8 @@ class OutputOptions:
 
     def entries(self) -> list[tuple[str, str]]:
         """(kind, name) of every output: kind 'vgroup' or 'attr'."""
-        attrs = (self.roi_weight, self.color, self.roi_color, self.match, self.confidence)
+        attrs = (self.roi_weight, self.color, self.roi_color, self.match, self.confidence, self.point_face,
+                 self.point_bary)
         return [("vgroup", self.roi_group)] + [("attr", name) for name in attrs]
 
     def check(self) -> None:

@@ -37,7 +37,8 @@ def _reference_names(self, _context, edit_text):
     if ref is None or ref.type != "MESH":
         return []
     names = [g.name for g in ref.vertex_groups]
-    names += [a.name for a in ref.data.attributes if a.domain == "POINT" and not a.name.startswith(".")]
+    names += [a.name for a in ref.data.attributes if a.domain in ("POINT", "FACE") and not a.name.startswith(".")]
+    names += [n for n in ("material_index", "face_sets") if n not in names]
     return [n for n in names if edit_text.lower() in n.lower()]
 
 
@@ -199,11 +200,42 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
         description="Also write over your own vertex groups and attributes of the same names. Your originals are "
         "put aside first (hidden), and Clear Results puts them back as they were",
     )
-    # carrying more (issue item 5)
+    # Transfer More
     transfer_source: StringProperty(
-        name="Source", description="Vertex group or point attribute of the reference", search=_reference_names
+        name="Source",
+        description="Vertex group, point attribute or face data (material_index, face_sets, an integer face "
+        "attribute) of the reference",
+        search=_reference_names,
     )
     transfer_output: StringProperty(name="Output", description="Name on the targets (default: roifmap_<source>)")
+    transfer_mode: EnumProperty(
+        name="Mix mode",
+        items=(
+            ("REPLACE", "Replace", "Replace the output's previous values"),
+            ("ADD", "Add", "Add to the previous values (clipped to 1)"),
+            ("MAX", "Max", "Keep the larger of old and new"),
+            ("MIX", "Mix", "Blend old and new by the mix factor"),
+        ),
+        default="REPLACE",
+        description="How point data combine with roifmap's previous values of the output (face data are replaced)",
+    )
+    transfer_factor: FloatProperty(
+        name="Mix factor", min=0.0, max=1.0, default=1.0, subtype="FACTOR",
+        description="Mix: old + factor x (new - old)",
+    )
+    transfer_interpolate: BoolProperty(
+        name="Interpolate",
+        default=True,
+        description="Interpolate point data through the precise point maps (off: copy the matched vertex's value)",
+    )
+    transfer_maps: EnumProperty(
+        name="Maps",
+        items=(
+            ("RUN", "Last run", "The maps each target's latest run stored on it"),
+            ("FILE", "Loaded file", "The maps of the maps.npz file loaded with Load Maps"),
+        ),
+        default="RUN",
+    )
 
     def target_objects(self) -> list:
         return [t.object for t in self.targets]

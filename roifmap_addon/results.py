@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 WRITE_MODES = ("REPLACE", "ADD", "MAX")
+TRANSFER_MODES = (*WRITE_MODES, "MIX")  # Transfer More also mixes: old + factor * (new - old)
 
 # Two-colour ramp for the ROI (grey outside, warm orange inside): readable on any shading and in print.
 _OUTSIDE = np.array([0.62, 0.64, 0.68])
@@ -49,11 +50,15 @@ def round_trip_confidence(
     return conf.astype(np.float32)
 
 
-def combine(old: np.ndarray | None, new: np.ndarray, mode: str) -> np.ndarray:
-    """Merge `new` weights into `old` ((N,) each, or old None): REPLACE keeps new, ADD sums (clipped to 1),
-    MAX keeps the larger."""
-    if mode not in WRITE_MODES:
-        raise ValueError(f"write mode must be one of {WRITE_MODES}, got {mode!r}")
+def combine(old: np.ndarray | None, new: np.ndarray, mode: str, factor: float = 1.0) -> np.ndarray:
+    """Merge `new` weights into `old` ((N,) or (N, w) each, or old None): REPLACE keeps new, ADD sums (clipped
+    to 1), MAX keeps the larger, MIX blends old + factor * (new - old) (a missing old counts as 0, as a vertex
+    outside a group has weight 0)."""
+    if mode not in TRANSFER_MODES:
+        raise ValueError(f"write mode must be one of {TRANSFER_MODES}, got {mode!r}")
+    if mode == "MIX":
+        base = np.zeros_like(new) if old is None else old
+        return base + float(factor) * (new - base)
     if old is None or mode == "REPLACE":
         return new
     if mode == "ADD":
@@ -66,3 +71,32 @@ def triangle_area(vertices: np.ndarray, triangles: np.ndarray) -> float:
     e1 = vertices[triangles[:, 1]] - vertices[triangles[:, 0]]
     e2 = vertices[triangles[:, 2]] - vertices[triangles[:, 0]]
     return float(0.5 * np.linalg.norm(np.cross(e1, e2), axis=1).sum())
+
+
+def interpolate(values: np.ndarray, triangles: np.ndarray, faces: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Values at points on triangles: (N,) or (N, w) per-vertex `values` of a mesh with (T, 3) `triangles`, at
+    the points (faces (M,) triangle ids, bary (M, 3) weights of their corners) -> (M,) or (M, w) float64."""
+    corners = np.asarray(values, dtype=np.float64)[triangles[faces]]  # (M, 3) or (M, 3, w)
+    weights = bary if corners.ndim == 2 else bary[:, :, None]
+    return (corners * weights).sum(axis=1)
+
+
+def nearest_corner(triangles: np.ndarray, faces: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """(M,) the corner vertex of each point's triangle with the largest weight (for values that cannot be
+    interpolated: integers, booleans)."""
+    return triangles[faces, np.argmax(bary, axis=1)]
+
+
+def face_majority(values: np.ndarray, loop_poly: np.ndarray, n_faces: int) -> np.ndarray:
+    """(n_faces,) int64: per face, the most frequent of the (L,) integer `values` of its loops (`loop_poly` (L,)
+    the face of each loop); ties go to the smallest value, faces without loops get 0."""
+    values = np.asarray(values, dtype=np.int64)
+    pairs, counts = np.unique(np.stack([loop_poly, values], axis=1), axis=0, return_counts=True)
+    # per face: highest count first, then the smallest value; np.unique sorted the pairs by (face, value)
+    order = np.lexsort((pairs[:, 1], -counts, pairs[:, 0]))
+    pairs = pairs[order]
+    first = np.ones(len(pairs), dtype=bool)
+    first[1:] = pairs[1:, 0] != pairs[:-1, 0]
+    out = np.zeros(n_faces, dtype=np.int64)
+    out[pairs[first, 0]] = pairs[first, 1]
+    return out

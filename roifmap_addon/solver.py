@@ -54,6 +54,7 @@ def solve(job: Job, progress=None) -> dict:
             settings=job.settings,
             names=job.names,
             progress=progress,
+            point_stage=job.outputs.resolved_stage(job.partial),
         )
     except core.Cancelled:
         raise
@@ -89,6 +90,7 @@ class WorkerRun:
             "partial": job.partial,
             "names": job.names,
             "settings": worker.settings_to_dict(job.settings),
+            "point_stage": job.outputs.resolved_stage(job.partial),
         }
         with open(os.path.join(self.dir, worker.JOB_FILE), "w", encoding="utf-8") as fh:
             json.dump(spec, fh)

@@ -151,7 +151,18 @@ class ROIFMAP_PT_transfer(_Panel, bpy.types.Panel):
         col = self.layout.column()
         col.prop(props, "transfer_source")
         col.prop(props, "transfer_output")
+        col.prop(props, "transfer_mode", expand=True)
+        if props.transfer_mode == "MIX":
+            col.prop(props, "transfer_factor")
+        col.prop(props, "transfer_interpolate")
+        col.prop(props, "transfer_maps", expand=True)
+        if props.transfer_maps == "FILE":
+            maps = api.loaded_maps()
+            col.label(text=maps.summary().removeprefix("roifmap: ") if maps else "No maps file loaded", icon="FILE")
         col.operator("roifmap.transfer_attribute")
+        row = col.row(align=True)
+        row.operator("roifmap.load_maps", icon="IMPORT")
+        row.operator("roifmap.export_maps", icon="EXPORT")
 
 
 class ROIFMAP_PT_qa(_Panel, bpy.types.Panel):

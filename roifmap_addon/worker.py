@@ -7,7 +7,7 @@ in-process for blocking runs, and the modal operator runs this file as a script 
 A job folder holds
   job.json     : sys_path (the parent's, for numpy, scipy and the extension's bundled wheels), core_dir,
                  core_package (the package name core has in Blender), cache_dir (or null), partial, names,
-                 settings (see :func:`settings_to_dict`)
+                 settings (see :func:`settings_to_dict`), point_stage (the stage of the point maps, or null)
   input.npz    : vertices_<i> (N_i, 3) float64, triangles_<i> (T_i, 3) int64, roi_triangles (R,) int64
 The worker writes
   messages.jsonl : one JSON object per line: {"progress": f, "message": s} while it runs, then one
@@ -60,7 +60,7 @@ def _json_default(value):
     return str(value)
 
 
-def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progress=None) -> dict:
+def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progress=None, point_stage=None) -> dict:
     """Run core.refine_collection and flatten its result into the arrays the add-on writes.
 
     shapes : list of (vertices (N_i, 3) float64, triangles (T_i, 3) int64), shapes[0] the reference
@@ -69,6 +69,9 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
     "roi_function_<i>": (N_i,) float, "roi_mask_<i>": (N_i,) bool, "covered_<i>": (N_0,) bool (partial only),
     "diagnostics": 0-d str (JSON)} for every shape i >= 1 and stage in STAGES; roi_* also for i = 0. A shape
     the core could not refine (in diagnostics["failed"] with the reason) has no arrays.
+    With `point_stage` (one of STAGES), also the precise point maps of that stage from every shape to the
+    reference (result.point_map(i, 0, point_stage); identity corners for i = 0): "point_face_<i>" (N_i,) ids of
+    the reference's triangles (shapes[0][1]), "point_bary_<i>" (N_i, 3) barycentric weights, and "point_stage".
     progress(fraction, message) sees the core's run up to MAPS_FROM and then the vertex maps, which the
     core computes when they are asked for (a nearest-neighbour search each: minutes on 50k-vertex shapes).
     """
@@ -85,11 +88,18 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
         for stage in STAGES:
             out[f"map_i0_{stage}_{i}"] = np.asarray(result.vertex_map(i, 0, stage), dtype=np.int64)
             out[f"map_0i_{stage}_{i}"] = np.asarray(result.vertex_map(0, i, stage), dtype=np.int64)
+        if point_stage is not None:
+            faces, bary = result.point_map(i, 0, point_stage)
+            out[f"point_face_{i}"], out[f"point_bary_{i}"] = np.asarray(faces, np.int64), np.asarray(bary, np.float64)
         out[f"roi_function_{i}"] = np.asarray(result.roi_function(i), dtype=np.float64)
         out[f"roi_mask_{i}"] = np.asarray(result.roi_mask(i), dtype=bool)
         covered = result.covered(i)
         if covered is not None:
             out[f"covered_{i}"] = np.asarray(covered, dtype=bool)
+    if point_stage is not None:
+        faces, bary = result.point_map(0, 0, point_stage)
+        out["point_face_0"], out["point_bary_0"] = np.asarray(faces, np.int64), np.asarray(bary, np.float64)
+        out["point_stage"] = np.array(str(point_stage))
     out["diagnostics"] = np.array(json.dumps(result.diagnostics, default=_json_default))
     report(1.0, "done")
     return out
@@ -142,6 +152,7 @@ def main(job_dir: str) -> int:
                 settings=settings_from_dict(core, job["settings"]),
                 names=job["names"],
                 progress=progress,
+                point_stage=job.get("point_stage"),
             )
             tmp = os.path.join(job_dir, "result.tmp.npz")
             np.savez(tmp, **arrays)

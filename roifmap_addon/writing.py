@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import zlib
 from dataclasses import asdict, dataclass
 
 import bpy
@@ -23,6 +24,8 @@ class RunResult:
 
     names: list[str]
     arrays: dict
+    reference_triangles: np.ndarray | None = None  # (T, 3): the triangles the point maps index
+    reference_triangle_face: np.ndarray | None = None  # (T,): the reference polygon of each
 
     def vertex_map(self, i: int, j: int, stage: str = "roi") -> np.ndarray:
         """(N_i,) vertex ids on shape j; one of i, j must be 0 (the reference)."""
@@ -47,6 +50,22 @@ def read_run_record(obj) -> dict | None:
     return json.loads(raw) if isinstance(raw, str) else None
 
 
+def triangles_fingerprint(triangles: np.ndarray) -> dict:
+    """What identifies the reference's triangulation the point maps index: the triangle count and a checksum."""
+    tris = np.ascontiguousarray(triangles, dtype=np.int64)
+    return {"triangles": int(len(tris)), "crc32": int(zlib.crc32(tris.tobytes()))}
+
+
+def _point_map(arrays: dict, i: int, match: np.ndarray, reference_triangles: np.ndarray):
+    """(faces (N_i,) int32, bary (N_i, 3) float32): the run's point map of shape i to the reference, or the
+    matched vertices as corner points when the arrays hold none."""
+    if f"point_face_{i}" in arrays:
+        faces, bary = arrays[f"point_face_{i}"], arrays[f"point_bary_{i}"]
+    else:
+        faces, bary = core.pointmap.corner_points(match, reference_triangles)
+    return np.asarray(faces, dtype=np.int32), np.asarray(bary, dtype=np.float32)
+
+
 def _find_object(uid: int, name: str):
     obj = bpy.data.objects.get(name)
     if obj is not None and obj.session_uid == uid:
@@ -59,7 +78,11 @@ def _shape_outputs(job: Job, arrays: dict, i: int) -> dict:
     vertices = job.shapes[i][0]
     if i == 0:
         roi = job.roi_vertices.astype(np.float64)
+        match = np.arange(len(vertices), dtype=np.int32)
+        faces, bary = _point_map(arrays, 0, match, job.shapes[0][1])
         return {
+            "point_face": faces,
+            "point_bary": bary,
             "roi_group": roi,
             "roi_weight": roi,
             "color": job.reference_colors,
@@ -72,7 +95,10 @@ def _shape_outputs(job: Job, arrays: dict, i: int) -> dict:
     m_0i = arrays[f"map_0i_{stage}_{i}"]
     roi_function = arrays[f"roi_function_{i}"]
     area = results.triangle_area(vertices, job.shapes[i][1])
+    faces, bary = _point_map(arrays, i, m_i0, job.shapes[0][1])
     return {
+        "point_face": faces,
+        "point_bary": bary,
         "roi_group": job.roi_vertices[m_i0].astype(np.float64),
         "roi_weight": np.clip(roi_function, 0.0, 1.0),
         "color": job.reference_colors[m_i0],
@@ -93,12 +119,14 @@ def _write_shape(obj, values: dict, job: Job) -> list[str]:
     mesh_io.write_point_attribute(obj, o.roi_color, "FLOAT_COLOR", values["roi_color"])
     mesh_io.write_point_attribute(obj, o.match, "INT", values["match"])
     mesh_io.write_point_attribute(obj, o.confidence, "FLOAT", values["confidence"])
+    mesh_io.write_point_attribute(obj, o.point_face, "INT", values["point_face"])
+    mesh_io.write_point_attribute(obj, o.point_bary, "FLOAT_VECTOR", values["point_bary"])
     mesh_io.set_active_color(obj, o.color)
     obj.data.update()
     return [name for _, name in o.entries()]
 
 
-def _run_record(job: Job, i: int, diagnostics: dict) -> str:
+def _run_record(job: Job, i: int, diagnostics: dict, arrays: dict) -> str:
     shapes = diagnostics.get("shapes") or []
     return json.dumps(
         {
@@ -112,6 +140,8 @@ def _run_record(job: Job, i: int, diagnostics: dict) -> str:
             "settings": worker.settings_to_dict(job.settings),
             "outputs": asdict(job.outputs),
             "stage_used": job.outputs.resolved_stage(job.partial),
+            "point_stage": str(arrays["point_stage"]) if "point_stage" in arrays else None,
+            "reference_faces": triangles_fingerprint(job.shapes[0][1]),
             "core_timings": diagnostics.get("timings", {}),
             "shape_diagnostics": shapes[i] if i < len(shapes) else {},
         },
@@ -162,7 +192,7 @@ def apply(job: Job, arrays: dict, *, seconds: float = 0.0) -> RunReport:
             else:
                 values = _shape_outputs(job, arrays, i)
                 entry.outputs = _write_shape(obj, values, job)
-                obj[mesh_io.RUN_KEY] = _run_record(job, i, diagnostics)
+                obj[mesh_io.RUN_KEY] = _run_record(job, i, diagnostics, arrays)
                 entry.status = "written"
                 if name in job.cleaned:
                     entry.warnings.append(_cleaning_line(name, job.cleaned[name]))
@@ -174,7 +204,12 @@ def apply(job: Job, arrays: dict, *, seconds: float = 0.0) -> RunReport:
             report.targets.append(entry)
     if not job.outputs.write_reference and job.names[0] in job.cleaned:
         report.warnings.append(_cleaning_line(job.names[0], job.cleaned[job.names[0]]))
-    _LAST = RunResult(names=list(job.names), arrays=arrays)
+    _LAST = RunResult(
+        names=list(job.names),
+        arrays=arrays,
+        reference_triangles=job.shapes[0][1],
+        reference_triangle_face=job.reference_triangle_face,
+    )
     return report
 
 

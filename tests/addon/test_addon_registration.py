@@ -15,6 +15,8 @@ OPERATORS = (
     "refine_and_transfer",
     "clear_results",
     "transfer_attribute",
+    "export_maps",
+    "load_maps",
     "show_colormap",
     "contact_sheet",
 )

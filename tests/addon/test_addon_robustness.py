@@ -23,7 +23,15 @@ from test_addon_modal import ESC, _drive
 pytestmark = pytest.mark.bpy
 operator = test_addon_modal.operator  # the modal tests' stand-in for the operator instance, as a fixture here
 
-OUTPUT_ATTRIBUTES = {"roifmap_roi_weight", "roifmap_color", "roifmap_roi_color", "roifmap_match", "roifmap_confidence"}
+OUTPUT_ATTRIBUTES = {
+    "roifmap_roi_weight",
+    "roifmap_color",
+    "roifmap_roi_color",
+    "roifmap_match",
+    "roifmap_confidence",
+    "roifmap_point_face",
+    "roifmap_point_bary",
+}
 OWNED = {"vgroup:roifmap_roi"} | {f"attr:{name}" for name in OUTPUT_ATTRIBUTES}
 
 

@@ -17,6 +17,8 @@ OUTPUT_TYPES = {
     "roifmap_roi_color": "FLOAT_COLOR",
     "roifmap_match": "INT",
     "roifmap_confidence": "FLOAT",
+    "roifmap_point_face": "INT",
+    "roifmap_point_bary": "FLOAT_VECTOR",
 }
 
 
@@ -243,7 +245,7 @@ def test_other_reference_data_travel_through_the_maps(bpy, api, scene, collectio
     paint = reference.data.attributes.new("paint", "FLOAT_COLOR", "POINT")
     rgba = np.hstack([np.repeat(height[:, None], 3, axis=1), np.ones((len(height), 1))]).astype(np.float32)
     paint.data.foreach_set("color", rgba.ravel())
-    with pytest.raises(api.RoifmapError, match="no vertex group or point attribute 'nothing'"):
+    with pytest.raises(api.RoifmapError, match="no vertex group or point attribute 'nothing', nor face data"):
         api.transfer_attribute(reference, targets, "nothing")
     report = api.transfer_attribute(reference, targets, "height")
     assert report.failed.keys() == {"shape_1", "shape_2"}  # no run yet
