@@ -25,6 +25,12 @@ from .nn import nearest_neighbors
 
 DENSE_MAX_SIZE = 3000  # nK up to which W is diagonalised densely (robust with the degenerate null space)
 SPARSE_MAX_FRACTION = 20  # above DENSE_MAX_SIZE, eigsh only when it is asked for at most nK / 20 pairs
+# nK up to which W_evals run on past the latent subspace to max(2m, K + 1); above, they stop one after it. Past
+# the gap the eigenvalues of a large network form a near-continuum (each eigenvalue of the network graph's
+# Laplacian K times over, split by the maps' noise) that Lanczos resolves slowly: on 500 synthetic shapes
+# (bench/cclb_scale.py) 2m = 72 pairs took 125 s at K = 40 and 2m = 180 took 13 min at K = 100, m + 1 = 91
+# pairs 19 s; at nK = 4000 (100 shapes, K = 40) 27 s against 0.5 s
+TAIL_MAX_SIZE = 3000
 ICSM_ZERO = 1e-4  # LP cycle slacks below this (Frobenius units) count as zero, as in pyFM
 CANONICALIZE = ("truncate_first", "canonicalize_first")
 
@@ -42,8 +48,10 @@ class CCLB:
     weights      : {(i, j): w_ij} edge weights used in W
     cycle_costs  : {(i, j, k): cost} of every directed 3-cycle i -> j -> k -> i (see :func:`cycle_cost`);
                    filled for weights="icsm" only
-    W_evals      : smallest eigenvalues of W, ascending (max(2m, K+1) of them, at most nK): a clear gap after
-                   m means the latent subspace is well defined; a consistent network has K zeros
+    W_evals      : smallest eigenvalues of W, ascending: max(2m, K+1) of them (at most nK) up to nK =
+                   TAIL_MAX_SIZE, above it one more than the latent vectors solved for (m + 1, or K + 1 with
+                   canonicalize_first): a clear gap after m means the latent subspace is well defined; a
+                   consistent network has K zeros
     column_norms : (n, m) |Y_i e_c|: about 1 when healthy; a column concentrated on a few shapes is suspect
     """
 
@@ -231,23 +239,31 @@ def clb_quad_form(fms: dict, weights: dict, n: int, k: int | None = None) -> sp.
     fm, k = _check_maps(fms, k, n)
     w = _check_weights(weights, fm)
     _check_connected([e for e in fm if w[e] > 0], n)
-    rows, cols, vals = [], [], []
-    block_r, block_c = np.indices((k, k))
+    # summed block by block, each (K, K) block stored once: a COO list of every edge's four blocks (24 bytes an
+    # entry until tocsr sums them) peaked at 4.5 GB for 500 shapes at K = 100, against 0.8 GB
+    eye = np.eye(k)
+    blocks: dict[tuple[int, int], np.ndarray] = {}
 
     def add(bi: int, bj: int, block: np.ndarray) -> None:
-        rows.append(bi * k + block_r.ravel())
-        cols.append(bj * k + block_c.ravel())
-        vals.append(block.ravel())
+        if (bi, bj) in blocks:
+            blocks[(bi, bj)] += block
+        else:
+            blocks[(bi, bj)] = block
 
     for (i, j), c_ij in fm.items():
         add(i, i, w[(i, j)] * (c_ij.T @ c_ij))
-        add(j, j, w[(i, j)] * np.eye(k))
+        add(j, j, w[(i, j)] * eye)
         add(i, j, -w[(i, j)] * c_ij.T)
         add(j, i, -w[(i, j)] * c_ij)
-    W = sp.coo_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n * k, n * k)
-    ).tocsr()
-    return ((W + W.T) * 0.5).tocsr()
+    # exactly symmetric: (W + W^T) / 2 block by block
+    for bi, bj in blocks:
+        if bi <= bj:
+            sym = (blocks[(bi, bj)] + blocks[(bj, bi)].T) * 0.5
+            blocks[(bi, bj)], blocks[(bj, bi)] = sym, sym.T
+    keys = sorted(blocks)
+    indptr = np.searchsorted([bi for bi, _ in keys], np.arange(n + 1))
+    data = np.stack([blocks.pop(key) for key in keys])
+    return sp.bsr_matrix((data, [bj for _, bj in keys], indptr), shape=(n * k, n * k)).tocsr()
 
 
 def _smallest_eigenpairs(W: sp.csr_matrix, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -336,7 +352,8 @@ def consistent_latent_basis(
         raise NetworkError(f"weights must be 'icsm', 'adjacency' or a dict, got {type(weights).__name__}")
     W = clb_quad_form(fm, weights, n, k)
     n_clb = m if canonicalize == "truncate_first" else k
-    w_evals, vecs = _smallest_eigenpairs(W, min(n * k, max(2 * m, k + 1)))
+    count = max(2 * m, k + 1) if n * k <= TAIL_MAX_SIZE else n_clb + 1
+    w_evals, vecs = _smallest_eigenpairs(W, min(n * k, count))
     clb = vecs[:, :n_clb] * np.sqrt(n)  # unit eigenvectors -> sum_i Y_i^T Y_i = n I
     Y, nu = canonical_basis([clb[i * k : (i + 1) * k] for i in range(n)], evals, m)
     norms = np.array([np.linalg.norm(y, axis=0) for y in Y])

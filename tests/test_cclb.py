@@ -108,6 +108,23 @@ def test_truncate_first_is_the_optimal_subspace(monkeypatch, solver, weights):
     np.testing.assert_allclose(res.W_evals, spectrum[: len(res.W_evals)], atol=1e-9)
 
 
+@pytest.mark.parametrize("canonicalize", cclb.CANONICALIZE)
+def test_large_network_path_matches_the_dense_solver(monkeypatch, canonicalize):
+    # above TAIL_MAX_SIZE W_evals stop one past the latent vectors solved for; forced here, through eigsh
+    n, k, m = 8, 10, 6
+    _, fms, evals = latent_network(n, k, noise=0.3, seed=8)
+    dense = cclb.consistent_latent_basis(fms, evals, m, weights="adjacency", canonicalize=canonicalize)
+    monkeypatch.setattr(cclb, "TAIL_MAX_SIZE", 0)
+    monkeypatch.setattr(cclb, "DENSE_MAX_SIZE", 0)
+    monkeypatch.setattr(cclb, "SPARSE_MAX_FRACTION", 2)
+    res = cclb.consistent_latent_basis(fms, evals, m, weights="adjacency", canonicalize=canonicalize)
+    n_clb = m if canonicalize == "truncate_first" else k
+    assert len(dense.W_evals) == max(2 * m, k + 1) and len(res.W_evals) == n_clb + 1
+    np.testing.assert_allclose(res.W_evals, dense.W_evals[: n_clb + 1], atol=1e-9)
+    np.testing.assert_allclose(res.nu, dense.nu, rtol=1e-9)
+    np.testing.assert_allclose(np.vstack(res.Y), np.vstack(dense.Y), atol=1e-8)
+
+
 def test_canonicalize_first_keeps_lowest_frequencies_of_full_clb():
     n, k, m = 5, 10, 4
     _, fms, evals = latent_network(n, k, noise=0.3, seed=4)
