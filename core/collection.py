@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from .diskcache import DiskCache
 from .executor import Failure, InProcess, Task
 from .groupwise import consistent_stages, trusted_vertices
 from .lmh import LocalHarmonics
@@ -51,6 +52,7 @@ def refine_collection(
     names=None,
     last_stage: str = "roi",
     runner=None,
+    cache=None,
 ) -> CollectionResult:
     """Refine dense correspondences across a collection, most accurately on the reference's ROI.
 
@@ -66,6 +68,10 @@ def refine_collection(
     runner : where the per-shape and per-edge tasks run (core.executor): this process by default, a Dask
       cluster with core.dask_runner.DaskRunner; the results are the same. Each item of ``shapes`` may then
       also be a handle of that runner (e.g. a future of a task that reads the mesh on a worker).
+    cache : optional folder or core.diskcache.DiskCache keeping the automatic pairwise stage's edges by
+      content (both meshes, the settings the stage reads): a rerun with another ROI or other groupwise
+      settings reads them instead of matching again; diagnostics["pairwise_edges"] says, per matched pair,
+      "cached", "computed" or "failed". Given initial_maps are always refined again.
     Returns a CollectionResult.
     """
     settings = settings or Settings()
@@ -108,9 +114,10 @@ def refine_collection(
     t = time.perf_counter()
     if initial_maps is None:
         edges = [(i, j) for i, j in network_edges(n) if i in members and j in members]
-        initial, refined, covered = match_network(members, prepared_handles, edges, partial, settings, runner, report,
-                                                  warnings)
+        initial, refined, covered, edge_status = match_network(members, prepared_handles, edges, partial, settings,
+                                                               runner, report, warnings, _disk_cache(cache))
     else:
+        edge_status = {}
         initial = check_initial_maps(initial_maps, members, cleans, n, failed, warnings)
         refined, covered = refine_given(initial, members, prepared_handles, partial, settings, runner, report,
                                         warnings)
@@ -185,6 +192,7 @@ def refine_collection(
         "local_cclb": None if local_cclb is None else _cclb_diagnostics(local_cclb),
         "settings": settings.as_dict(),
         "last_stage": last_stage,
+        "pairwise_edges": [{"shapes": [a, b], "status": s} for (a, b), s in sorted(edge_status.items())],
     }
     return CollectionResult(
         names=names,
@@ -218,6 +226,10 @@ def lmh_task(prepared, name: str, roi: np.ndarray, settings: Settings, k_global:
     clean, spec = prepared
     return shape_local_harmonics(Member(name, clean.vertices, clean.faces, clean.report, spec, 1.0), roi, settings,
                                  k_global)
+
+
+def _disk_cache(cache) -> DiskCache | None:
+    return cache if cache is None or isinstance(cache, DiskCache) else DiskCache(cache)
 
 
 def _eigs(settings: Settings, part: bool) -> int:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .diskcache import content_key
 from .executor import Failure, Task
 from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import MeshReport, p2p_from_user
@@ -134,7 +135,7 @@ def network_edges(n: int) -> list[tuple[int, int]]:
     return sorted(star + chain)
 
 
-def match_network(members, prepared, edges, partial, settings, runner, report, warnings):
+def match_network(members, prepared, edges, partial, settings, runner, report, warnings, cache=None):
     """Initial and refined vertex maps on every edge with match_pair's chain, one fit per unordered pair.
 
     prepared : {i: handle of shape i's (CleanMesh, Spectrum)} on ``runner`` (core.executor), which runs one
@@ -144,10 +145,12 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
     two instances the paper takes S_i as full and S_{i+1} as the part, we take the one of smaller area as the
     part (FSPM assumes the part is contained in the full shape, and a later scan can cover more); two
     instances whose coverages of the reference are not nested (Settings.partial_containment) are not matched
-    directly.
+    directly. cache : optional core.diskcache.DiskCache; a pair whose inputs (both clean meshes, names, the
+    settings of this stage, the fit's start) it holds is read from it instead of matched.
+    Returns (initial, refined, covered, {(a, b): "computed", "cached" or "failed"} per matched pair).
     """
     pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})
-    initial, refined, covered = {}, EdgeMaps(), {}
+    initial, refined, covered, status = {}, EdgeMaps(), {}, {}
     ready = {}
     if not partial:
         used = sorted({x for pair in pairs for x in pair})
@@ -162,10 +165,11 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
 
     # two waves: an instance pair needs its shapes' pairs with the reference (the fit's start, the coverages)
     for wave in ([p for p in pairs if p[0] == 0], [p for p in pairs if p[0] != 0]):
-        tasks, keys = [], []
+        tasks, keys, results = [], {}, {}
         for i, j in wave:
             a, b = part_and_full(members, i, j) if partial else (j, i)
             label = f"pairwise maps {members[b].name} <-> {members[a].name}"
+            start = None
             if partial:
                 if a in covered and b in covered:
                     mass_0 = members[0].spectrum.mass
@@ -176,14 +180,23 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
                                         "(partial matching needs the part inside the other shape); they are joined "
                                         "through the reference")
                         continue
-                args = (prepared[a], prepared[b], settings, (members[a].name, members[b].name))
-                tasks.append(Task(_partial_pair_task, args, f"edge-{a}-{b}", label))
+                names = (members[a].name, members[b].name)
+                task = Task(_partial_pair_task, (prepared[a], prepared[b], settings, names), f"edge-{a}-{b}", label)
             else:
                 # a -> 0 -> b, with fm_0b ~ fm_b0^T (near-isometric): the fit of an instance pair starts there
                 start = fm_to_ref[b].T @ fm_to_ref[a] if a in fm_to_ref and b in fm_to_ref else None
-                tasks.append(Task(_full_pair_task, (ready[a], ready[b], settings, start), f"edge-{a}-{b}", label))
-            keys.append((a, b))
-        for (a, b), pm in zip(keys, runner.fetch(runner.run(tasks, progress)), strict=True):
+                task = Task(_full_pair_task, (ready[a], ready[b], settings, start), f"edge-{a}-{b}", label)
+            keys[(a, b)] = _edge_key(members[a], members[b], partial, settings, start) if cache is not None else None
+            results[(a, b)] = None if cache is None else _cached_pair(cache.load(keys[(a, b)]))
+            if results[(a, b)] is None:
+                tasks.append(task)
+        computed = [pair for pair, pm in results.items() if pm is None]
+        for pair, pm in zip(computed, runner.fetch(runner.run(tasks, progress)), strict=True):
+            results[pair] = pm
+            if cache is not None and not isinstance(pm, Failure):
+                cache.store(keys[pair], _pair_arrays(pm))
+        for (a, b), pm in results.items():
+            status[(a, b)] = "failed" if isinstance(pm, Failure) else "computed" if (a, b) in computed else "cached"
             if isinstance(pm, Failure):
                 warnings.append(f"matching {members[a].name} <-> {members[b].name} failed: {pm.reason}")
                 continue
@@ -196,7 +209,35 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
             initial[(a, b)], initial[(b, a)] = pm.initial_ab, pm.initial_ba
             refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
         done[0] += len(wave)
-    return initial, refined, covered
+    return initial, refined, covered, status
+
+
+# the settings read after the pairwise stage: changing them keeps a cached edge valid
+_LATER_SETTINGS = ("cclb_", "lmh_", "roi_", "latent_", "cycle_weights", "partial_trust_tol")
+_EDGE_CACHE_VERSION = "pairwise-edge-1"
+
+
+def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Settings, start) -> str:
+    relevant = {k: v for k, v in settings.as_dict().items() if not k.startswith(_LATER_SETTINGS)}
+    return content_key(_EDGE_CACHE_VERSION, member_a.name, member_a.vertices, member_a.faces, member_b.name,
+                       member_b.vertices, member_b.faces, partial, sorted(relevant.items()), start)
+
+
+def _pair_arrays(pm: PairMaps) -> dict:
+    """What the collection keeps of a matched pair, as arrays for core.diskcache."""
+    arrays = {"initial_ab": pm.initial_ab, "initial_ba": pm.initial_ba, "refined_ab": pm.refined_ab,
+              "refined_ba": pm.refined_ba, "fm_ab": pm.fm_ab, "warnings": np.array(pm.warnings, dtype=str)}
+    if pm.covered_b is not None:
+        arrays["covered_b"] = pm.covered_b
+    return arrays
+
+
+def _cached_pair(arrays: dict | None) -> PairMaps | None:
+    if arrays is None:
+        return None
+    return PairMaps(arrays["initial_ab"], arrays["initial_ba"], arrays["refined_ab"], arrays["refined_ba"],
+                    arrays["fm_ab"], reports=(), warnings=[str(w) for w in arrays["warnings"]],
+                    covered_b=arrays.get("covered_b"))
 
 
 def _full_shape_task(prepared, settings: Settings) -> PreparedShape:

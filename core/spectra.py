@@ -9,18 +9,16 @@ Results are cached by content, so a repeated request for the same geometry costs
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import robust_laplacian
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
+from .diskcache import DEFAULT_MAX_BYTES, DiskCache
 from .mesh import MeshError, validate_mesh
 
 LAPLACIANS = ("mesh", "point_cloud")
@@ -114,58 +112,34 @@ def _solve_eigs(L: sp.csr_matrix, mass: np.ndarray, k: int, sigma: float, name: 
 _CACHE: OrderedDict[str, Spectrum] = OrderedDict()
 _CACHE_SIZE = 32
 _VERSION = "spectra-1"
-_DISK_CACHE: Path | None = None
+_DISK_CACHE: DiskCache | None = None
 
 
-def set_disk_cache(folder) -> None:
-    """Also keep spectra as .npz files in ``folder`` (created if needed); None turns the disk cache off."""
+def set_disk_cache(folder, max_bytes: int = DEFAULT_MAX_BYTES) -> None:
+    """Also keep spectra as .npz files in ``folder`` (created if needed), at most ``max_bytes`` in all (least
+    recently used pruned first); None turns the disk cache off."""
     global _DISK_CACHE
-    if folder is None:
-        _DISK_CACHE = None
-        return
-    path = Path(folder)
-    path.mkdir(parents=True, exist_ok=True)
-    _DISK_CACHE = path
+    _DISK_CACHE = None if folder is None else DiskCache(folder, max_bytes)
 
 
 def _disk_load(key: str) -> Spectrum | None:
-    if _DISK_CACHE is None:
+    data = None if _DISK_CACHE is None else _DISK_CACHE.load(key)
+    if data is None:
         return None
-    file = _DISK_CACHE / f"{key}.npz"
     try:
-        with np.load(file, allow_pickle=False) as data:
-            L = sp.csr_matrix((data["L_data"], data["L_indices"], data["L_indptr"]), shape=tuple(data["L_shape"]))
-            return Spectrum(
-                data["evals"], data["evecs"], data["mass"], L, float(data["scale"]), str(data["laplacian"])
-            )
-    except (OSError, KeyError, ValueError):
-        return None  # absent or unreadable (a partial write of another process): recompute
+        L = sp.csr_matrix((data["L_data"], data["L_indices"], data["L_indptr"]), shape=tuple(data["L_shape"]))
+        return Spectrum(data["evals"], data["evecs"], data["mass"], L, float(data["scale"]), str(data["laplacian"]))
+    except (KeyError, ValueError):
+        return None  # an entry of another version: recompute
 
 
 def _disk_store(key: str, spec: Spectrum) -> None:
     if _DISK_CACHE is None:
         return
     L = spec.stiffness
-    # write then rename, so a concurrent reader never sees half a file
-    fd, tmp = tempfile.mkstemp(dir=_DISK_CACHE, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as out:
-            np.savez(
-                out,
-                evals=spec.evals,
-                evecs=spec.evecs,
-                mass=spec.mass,
-                scale=spec.scale,
-                laplacian=spec.laplacian,
-                L_data=L.data,
-                L_indices=L.indices,
-                L_indptr=L.indptr,
-                L_shape=np.array(L.shape),
-            )
-        os.replace(tmp, _DISK_CACHE / f"{key}.npz")
-    except OSError as exc:
-        warnings.warn(f"spectra disk cache: could not write to {_DISK_CACHE} ({exc})", stacklevel=3)
-        Path(tmp).unlink(missing_ok=True)
+    _DISK_CACHE.store(key, {"evals": spec.evals, "evecs": spec.evecs, "mass": spec.mass, "scale": spec.scale,
+                            "laplacian": spec.laplacian, "L_data": L.data, "L_indices": L.indices,
+                            "L_indptr": L.indptr, "L_shape": np.array(L.shape)})
 
 
 def _key(vertices: np.ndarray, faces: np.ndarray | None, kind: str, sigma: float) -> str:

@@ -44,7 +44,8 @@ def cache_dir() -> str | None:
 def solve(job: Job, progress=None) -> dict:
     """Run the core on `job` in this process (blocking). progress(fraction, message) may raise
     core.Cancelled, which propagates. Core errors come back as RoifmapError."""
-    core.spectra.set_disk_cache(cache_dir())
+    folder = cache_dir()
+    core.spectra.set_disk_cache(folder)
     try:
         return worker.solve(
             core,
@@ -55,6 +56,7 @@ def solve(job: Job, progress=None) -> dict:
             names=job.names,
             progress=progress,
             point_stage=job.outputs.resolved_stage(job.partial),
+            cache_dir=folder,
         )
     except core.Cancelled:
         raise

@@ -60,7 +60,8 @@ def _json_default(value):
     return str(value)
 
 
-def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progress=None, point_stage=None) -> dict:
+def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progress=None, point_stage=None,
+          cache_dir=None) -> dict:
     """Run core.refine_collection and flatten its result into the arrays the add-on writes.
 
     shapes : list of (vertices (N_i, 3) float64, triangles (T_i, 3) int64), shapes[0] the reference
@@ -74,11 +75,14 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
     the reference's triangles (shapes[0][1]), "point_bary_<i>" (N_i, 3) barycentric weights, and "point_stage".
     progress(fraction, message) sees the core's run up to MAPS_FROM and then the vertex maps, which the
     core computes when they are asked for (a nearest-neighbour search each: minutes on 50k-vertex shapes).
+    cache_dir : optional folder whose "pairwise" subfolder keeps the pairwise stage's edges by content, so that
+    a run with another ROI reuses them (diagnostics["pairwise_edges"] says which were cached).
     """
     report = progress or (lambda fraction, message: None)
     result = core.refine_collection(
         shapes, roi_triangles, partial=partial, settings=settings, names=names,
         progress=lambda fraction, message: report(MAPS_FROM * fraction, message),
+        cache=os.path.join(cache_dir, "pairwise") if cache_dir else None,
     )
     out = {"roi_function_0": np.asarray(result.roi_function(0)), "roi_mask_0": np.asarray(result.roi_mask(0))}
     for i in range(1, len(shapes)):
@@ -153,6 +157,7 @@ def main(job_dir: str) -> int:
                 names=job["names"],
                 progress=progress,
                 point_stage=job.get("point_stage"),
+                cache_dir=job.get("cache_dir"),
             )
             tmp = os.path.join(job_dir, "result.tmp.npz")
             np.savez(tmp, **arrays)

@@ -143,6 +143,9 @@ def _run_record(job: Job, i: int, diagnostics: dict, arrays: dict) -> str:
             "point_stage": str(arrays["point_stage"]) if "point_stage" in arrays else None,
             "reference_faces": triangles_fingerprint(job.shapes[0][1]),
             "core_timings": diagnostics.get("timings", {}),
+            # the pairwise stage's edges of this shape: read from the cache of an earlier run or computed
+            "pairwise_edges": [{"with": job.names[b if a == i else a], "status": e["status"]}
+                               for e in diagnostics.get("pairwise_edges", []) for a, b in [e["shapes"]] if i in (a, b)],
             "shape_diagnostics": shapes[i] if i < len(shapes) else {},
         },
         default=str,

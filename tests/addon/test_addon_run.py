@@ -4,6 +4,8 @@ Clear results (restoring the user's data an overwrite replaced), and carrying ot
 maps."""
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -409,3 +411,30 @@ def test_clear_results_restores_the_users_data_that_overwrite_replaced(bpy, api,
     assert left == {"roifmap_confidence", "roifmap_color"}, left
     assert "roifmap_run" not in target and not any(k.startswith("roifmap") for k in target.data.keys())
     assert _outputs(bpy.data.objects["shape_2"]) == set()
+
+
+def test_a_rerun_with_another_roi_reuses_every_pairwise_edge_and_writes_a_fresh_runs_maps(bpy, api, scene, collection):
+    """Issue 15 item 1: the pairwise stage is kept by content in the extension's cache; a run with another ROI
+    reads it (every edge marked cached in the run record) and writes what a run with empty caches writes."""
+    from core.synthetic import ball_roi_faces
+
+    reference, targets = scene
+    cache = Path(api.cache_dir())
+    shutil.rmtree(cache / "pairwise", ignore_errors=True)
+    api.refine_and_transfer(reference, targets)
+    first = [json.loads(t["roifmap_run"])["pairwise_edges"] for t in targets]
+    assert all(e["status"] == "computed" for edges in first for e in edges) and all(first)
+    ref = collection.shapes[0]
+    flags = np.zeros(len(ref.faces), dtype=np.int32)
+    flags[ball_roi_faces(ref.vertices, ref.faces, ref.landmarks["head"], 0.1)] = 1
+    reference.data.attributes["roifmap_roi_faces"].data.foreach_set("value", flags)
+    api.refine_and_transfer(reference, targets)
+    again = [json.loads(t["roifmap_run"])["pairwise_edges"] for t in targets]
+    assert [len(e) for e in again] == [len(e) for e in first]
+    assert all(e["status"] == "cached" for edges in again for e in edges)
+    written = {t.name: point_attribute(t, "roifmap_match") for t in targets}
+    shutil.rmtree(cache, ignore_errors=True)  # a fresh run: no spectra, no edges kept
+    api.refine_and_transfer(reference, targets)
+    assert all(e["status"] == "computed" for t in targets for e in json.loads(t["roifmap_run"])["pairwise_edges"])
+    for t in targets:
+        np.testing.assert_array_equal(point_attribute(t, "roifmap_match"), written[t.name])
