@@ -53,6 +53,7 @@ def refine_collection(
     last_stage: str = "roi",
     runner=None,
     cache=None,
+    landmarks: dict | None = None,
 ) -> CollectionResult:
     """Refine dense correspondences across a collection, most accurately on the reference's ROI.
 
@@ -72,6 +73,10 @@ def refine_collection(
       content (both meshes, the settings the stage reads): a rerun with another ROI or other groupwise
       settings reads them instead of matching again; diagnostics["pairwise_edges"] says, per matched pair,
       "cached", "computed" or "failed". Given initial_maps are always refined again.
+    landmarks : optional {(0, i): (reference vertex ids (l,), their partners on shape i (l,))} (full shapes,
+      automatic initial maps): user-picked corresponding vertices. The pair's fit uses them as descriptors and
+      tries both orientations (a mirrored shape needs the orientation-reversing map; its pairs with other
+      instances try both too), and every stage's maps between the two shapes send each landmark to its partner.
     Returns a CollectionResult.
     """
     settings = settings or Settings()
@@ -109,13 +114,15 @@ def refine_collection(
     cleans = {i: c for i, (c, _) in prepared.items()}
     prepared_handles = {i: prepared_handles[i] for i in prepared}
     roi_0 = reference_roi(roi_faces, members[0], cleans[0])
+    pair_landmarks = _clean_landmarks(landmarks, cleans, names, partial, initial_maps is not None)
     timings["spectra"] = time.perf_counter() - t
 
     t = time.perf_counter()
     if initial_maps is None:
         edges = [(i, j) for i, j in network_edges(n) if i in members and j in members]
         initial, refined, covered, edge_status = match_network(members, prepared_handles, edges, partial, settings,
-                                                               runner, report, warnings, _disk_cache(cache))
+                                                               runner, report, warnings, _disk_cache(cache),
+                                                               pair_landmarks)
     else:
         edge_status = {}
         initial = check_initial_maps(initial_maps, members, cleans, n, failed, warnings)
@@ -205,6 +212,8 @@ def refine_collection(
         _roi_functions=roi_functions,
         _covered=[None] + [covered.get(i) for i in range(1, n)],
         _trusted=trusted,
+        _landmarks={key: value for (i, _), (ids_i, ids_0) in pair_landmarks.items() if i in position
+                    for key, value in (((position[i], 0), (ids_i, ids_0)), ((0, position[i]), (ids_0, ids_i)))},
         _embeddings=embeddings,
         _cleans=cleans,
         _paths=paths,
@@ -226,6 +235,39 @@ def lmh_task(prepared, name: str, roi: np.ndarray, settings: Settings, k_global:
     clean, spec = prepared
     return shape_local_harmonics(Member(name, clean.vertices, clean.faces, clean.report, spec, 1.0), roi, settings,
                                  k_global)
+
+
+def _clean_landmarks(landmarks, cleans, names, partial: bool, given_maps: bool) -> dict:
+    """{(i, 0): (ids on clean shape i, ids on the clean reference)} from the user's {(0, i): (ids on the
+    reference, ids on shape i)}, checked (landmarks of a failed shape are left out with it)."""
+    if not landmarks:
+        return {}
+    if partial or given_maps:
+        raise ValueError("landmarks steer the automatic initial maps of full shapes: they cannot be combined with "
+                         + ("partial=True" if partial else "initial_maps"))
+    out = {}
+    for key, value in landmarks.items():
+        if not (isinstance(key, tuple) and len(key) == 2 and key[0] == 0 and isinstance(key[1], (int, np.integer))
+                and 0 < key[1] < len(names)):
+            raise ValueError(f"landmarks: keys must be (0, i) with i an instance index in [1, {len(names)}), got "
+                             f"{key!r}")
+        i = int(key[1])
+        try:
+            ids_0, ids_i = (np.asarray(v) for v in value)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"landmarks[{key}]: expected (reference vertex ids, vertex ids on {names[i]})") from exc
+        if ids_0.shape != ids_i.shape or ids_0.ndim != 1 or not len(ids_0) or not (
+                np.issubdtype(ids_0.dtype, np.integer) and np.issubdtype(ids_i.dtype, np.integer)):
+            raise ValueError(f"landmarks[{key}]: expected two 1-D integer arrays of one length, got {ids_0.shape} and "
+                             f"{ids_i.shape}")
+        if i not in cleans:
+            continue
+        for ids, x in ((ids_0, 0), (ids_i, i)):
+            if ids.min() < 0 or ids.max() >= len(cleans[x].from_user):
+                raise ValueError(f"landmarks[{key}]: vertex ids of {names[x]} must lie in [0, "
+                                 f"{len(cleans[x].from_user)})")
+        out[(i, 0)] = (cleans[i].from_user[ids_i], cleans[0].from_user[ids_0])
+    return out
 
 
 def _disk_cache(cache) -> DiskCache | None:

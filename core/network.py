@@ -135,7 +135,7 @@ def network_edges(n: int) -> list[tuple[int, int]]:
     return sorted(star + chain)
 
 
-def match_network(members, prepared, edges, partial, settings, runner, report, warnings, cache=None):
+def match_network(members, prepared, edges, partial, settings, runner, report, warnings, cache=None, landmarks=None):
     """Initial and refined vertex maps on every edge with match_pair's chain, one fit per unordered pair.
 
     prepared : {i: handle of shape i's (CleanMesh, Spectrum)} on ``runner`` (core.executor), which runs one
@@ -146,7 +146,9 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
     part (FSPM assumes the part is contained in the full shape, and a later scan can cover more); two
     instances whose coverages of the reference are not nested (Settings.partial_containment) are not matched
     directly. cache : optional core.diskcache.DiskCache; a pair whose inputs (both clean meshes, names, the
-    settings of this stage, the fit's start) it holds is read from it instead of matched.
+    settings of this stage, the fit's start, its landmarks) it holds is read from it instead of matched.
+    landmarks : optional {(i, 0): ((l,) vertex ids on shape i, (l,) their partners on the reference)} (full
+    shapes): those pairs are fitted with landmark descriptors and both orientations (core.pairwise.match_prepared).
     Returns (initial, refined, covered, {(a, b): "computed", "cached" or "failed"} per matched pair).
     """
     pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})
@@ -185,8 +187,15 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
             else:
                 # a -> 0 -> b, with fm_0b ~ fm_b0^T (near-isometric): the fit of an instance pair starts there
                 start = fm_to_ref[b].T @ fm_to_ref[a] if a in fm_to_ref and b in fm_to_ref else None
-                task = Task(_full_pair_task, (ready[a], ready[b], settings, start), f"edge-{a}-{b}", label)
-            keys[(a, b)] = _edge_key(members[a], members[b], partial, settings, start) if cache is not None else None
+                # a shape matched to the reference with landmarks may be a mirror image: both orientations
+                both = any((x, 0) in (landmarks or {}) for x in (a, b))
+                if (a, b) in (landmarks or {}):
+                    task = Task(_landmark_pair_task, (prepared[a], prepared[b], settings, landmarks[(a, b)]),
+                                f"edge-{a}-{b}", label)
+                else:
+                    task = Task(_full_pair_task, (ready[a], ready[b], settings, start, both), f"edge-{a}-{b}", label)
+            extra = (None,) if partial else ((landmarks or {}).get((a, b), (None, None)) + (both,))
+            keys[(a, b)] = None if cache is None else _edge_key(members[a], members[b], partial, settings, start, extra)
             results[(a, b)] = None if cache is None else _cached_pair(cache.load(keys[(a, b)]))
             if results[(a, b)] is None:
                 tasks.append(task)
@@ -217,10 +226,10 @@ _LATER_SETTINGS = ("cclb_", "lmh_", "roi_", "latent_", "cycle_weights", "partial
 _EDGE_CACHE_VERSION = "pairwise-edge-1"
 
 
-def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Settings, start) -> str:
+def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Settings, start, extra: tuple) -> str:
     relevant = {k: v for k, v in settings.as_dict().items() if not k.startswith(_LATER_SETTINGS)}
     return content_key(_EDGE_CACHE_VERSION, member_a.name, member_a.vertices, member_a.faces, member_b.name,
-                       member_b.vertices, member_b.faces, partial, sorted(relevant.items()), start)
+                       member_b.vertices, member_b.faces, partial, sorted(relevant.items()), start, *extra)
 
 
 def _pair_arrays(pm: PairMaps) -> dict:
@@ -245,9 +254,20 @@ def _full_shape_task(prepared, settings: Settings) -> PreparedShape:
     return prepare_full_shape(clean.vertices, clean.faces, clean.report, spec, settings)
 
 
-def _full_pair_task(a: PreparedShape, b: PreparedShape, settings: Settings, start) -> PairMaps | Failure:
+def _full_pair_task(a: PreparedShape, b: PreparedShape, settings: Settings, start, both_orientations: bool
+                    ) -> PairMaps | Failure:
     try:
-        return match_prepared(a, b, settings, fm_start=start)
+        return match_prepared(a, b, settings, fm_start=start, both_orientations=both_orientations)
+    except MATCH_ERRORS as exc:
+        return Failure(str(exc))
+
+
+def _landmark_pair_task(prepared_a, prepared_b, settings: Settings, landmarks) -> PairMaps | Failure:
+    """A full pair with landmarks: both shapes prepared with their landmark descriptors, for this pair only."""
+    ready = [prepare_full_shape(c.vertices, c.faces, c.report, spec, settings, lm)
+             for (c, spec), lm in zip((prepared_a, prepared_b), landmarks, strict=True)]
+    try:
+        return match_prepared(*ready, settings, landmarks=landmarks)
     except MATCH_ERRORS as exc:
         return Failure(str(exc))
 

@@ -6,6 +6,7 @@ the vertex of b matched to vertex q of a.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -122,26 +123,42 @@ def match_pair(
     prep_a = prepare_full_shape(clean_a.vertices, clean_a.faces, clean_a.report, spec_a, settings, lm_a)
     prep_b = prepare_full_shape(clean_b.vertices, clean_b.faces, clean_b.report, spec_b, settings, lm_b)
     timings["descriptors"] = time.perf_counter() - t
-    maps = match_prepared(prep_a, prep_b, settings)
+    maps = match_prepared(prep_a, prep_b, settings, landmarks=None if lm_a is None else (lm_a, lm_b))
     maps.timings = {**timings, **maps.timings}
     return maps_to_user(maps, clean_a, clean_b)
 
 
 def match_prepared(
-    a: PreparedShape, b: PreparedShape, settings: Settings, fm_start: np.ndarray | None = None
+    a: PreparedShape, b: PreparedShape, settings: Settings, fm_start: np.ndarray | None = None, landmarks=None,
+    both_orientations: bool = False,
 ) -> PairMaps:
     """match_pair on two prepared full shapes: fitted functional map, its vertex maps, refinement.
 
     fm_start (k_b, k_a): optional guess of the fitted map a -> b, e.g. composed through a third shape; the
     fit's optimum is the same, it is only reached in fewer iterations.
+    landmarks : optional ((l,) vertex ids on a, (l,) their partners on b), the landmarks both shapes were
+    prepared with (prepare_full_shape(..., landmarks)). The fit then tries both orientations and keeps the
+    map that preserves the descriptors better: a mirrored shape (which only landmarks tell from its mirror
+    image) needs the orientation-reversing map, which the orientation term otherwise rules out. Every map
+    sends each landmark to its partner. both_orientations : try both without landmarks too (a pair of which one
+    shape may be mirrored, e.g. matched to the reference with landmarks).
     """
     t = time.perf_counter()
     spec_a, spec_b = a.spectrum, b.spectrum
     weights = FitWeights(settings.w_descr, settings.w_lap, settings.w_dcomm, settings.w_orient)
-    # both constants are positive (sign convention) and of norm 1 on unit-area shapes
-    fm_ab = fit_functional_map(
-        a.operators, b.operators, weights, first_coefficient=1.0, lap_mask=settings.lap_mask, start=fm_start
-    )
+    both = (landmarks is not None or both_orientations) and b.operators.orient_ops is not None
+    reversals = (False, True) if both else (False,)
+    fits = {}
+    for reverse in reversals:
+        ops_b = dataclasses.replace(b.operators, orient_ops=-b.operators.orient_ops) if reverse else b.operators
+        # both constants are positive (sign convention) and of norm 1 on unit-area shapes
+        # the fit's optimum does not depend on its start (its energy is quadratic), only its iteration count
+        fm = fit_functional_map(a.operators, ops_b, weights, first_coefficient=1.0, lap_mask=settings.lap_mask,
+                                start=fm_start)
+        coefs_a, coefs_b = a.operators.descr_coefs, b.operators.descr_coefs
+        fits[reverse] = (float(np.linalg.norm(fm @ coefs_a - coefs_b) / np.linalg.norm(coefs_b)), fm)
+    reverse = min(fits, key=lambda r: fits[r][0])
+    fm_ab = fits[reverse][1]
     fm_ba = fm_ab.T  # near-isometric pairs: the inverse of an orthogonal map is its transpose
     initial_ba = p2p_from_fm(fm_ab, spec_a.evecs, spec_b.evecs)
     initial_ab = p2p_from_fm(fm_ba, spec_b.evecs, spec_a.evecs)
@@ -152,6 +169,14 @@ def match_prepared(
         initial_ab, initial_ba, fm_ab, a.vertices, b.vertices, spec_a, spec_b, settings
     )
     timings["zoomout"] = time.perf_counter() - t
+    diagnostics = {}
+    if landmarks is not None:
+        lm_a, lm_b = landmarks
+        for p2p_ab, p2p_ba in ((initial_ab, initial_ba), (refined_ab, refined_ba)):
+            p2p_ab[lm_a], p2p_ba[lm_b] = lm_b, lm_a
+    if both:
+        diagnostics = {"orientation": "reversing" if reverse else "preserving",
+                       "descriptor_residual": {"reversing" if r else "preserving": e for r, (e, _) in fits.items()}}
     return PairMaps(
         initial_ab=initial_ab,
         initial_ba=initial_ba,
@@ -160,6 +185,7 @@ def match_prepared(
         fm_ab=fm_ab,
         reports=(a.report, b.report),
         timings=timings,
+        diagnostics=diagnostics,
     )
 
 

@@ -55,6 +55,7 @@ class CollectionResult:
     _paths: dict[tuple[int, int], list[int]] = field(default_factory=dict)
     _last_stage: str = "roi"
     _trusted: list[np.ndarray | None] = field(default_factory=list)
+    _landmarks: dict = field(default_factory=dict)  # {(i, j) positions: (rows on i, their images on j)}
 
     @property
     def n_shapes(self) -> int:
@@ -101,8 +102,8 @@ class CollectionResult:
         if stage in self._embeddings and a != b:
             emb = self._embeddings[stage]
             faces, bary = point_map_from_embeddings(emb[a], emb[b], clean_j.faces, p2p_ij=p2p)
-            kept = self._trusted_rows(a) if b == 0 else None
-            if kept is not None and kept.any():  # a kept pairwise image is that vertex itself
+            _, kept, _ = self._latent_limits(a, b)
+            if kept is not None:  # a kept pairwise image or a landmark's partner is that vertex itself
                 faces[kept], bary[kept] = corner_points(p2p[kept], clean_j.faces)
         else:
             faces, bary = corner_points(p2p, clean_j.faces)
@@ -133,14 +134,19 @@ class CollectionResult:
         return image
 
     def _latent_limits(self, i: int, j: int) -> tuple:
-        """latent_map's (covered, trusted, kept) for the positions i -> j: in a partial collection a part's
-        images of the reference are the reference vertices it covers, and its trusted vertices keep their
-        pairwise image (core.groupwise.trusted_vertices)."""
+        """latent_map's (covered, fixed rows, their images) for the positions i -> j: in a partial collection a
+        part's images of the reference are the reference vertices it covers, and its trusted vertices keep their
+        pairwise image (core.groupwise.trusted_vertices); landmarks keep their partners."""
         covered = self._covered[i] if j == 0 else None
-        if covered is None or not covered.any():
-            return None, None, None
-        trusted = self._trusted_rows(i)
-        return covered, trusted, None if trusted is None else self._clean_map(i, j, "pairwise")[trusted]
+        if covered is not None and not covered.any():
+            covered = None
+        trusted = self._trusted_rows(i) if covered is not None else None
+        rows = np.zeros(0, dtype=np.int64) if trusted is None else np.flatnonzero(trusted)
+        images = self._clean_map(i, j, "pairwise")[rows] if len(rows) else rows
+        if (i, j) in self._landmarks:
+            lm_rows, lm_images = self._landmarks[(i, j)]
+            rows, images = np.concatenate([rows, lm_rows]), np.concatenate([images, lm_images])
+        return covered, (rows if len(rows) else None), (images if len(rows) else None)
 
     def vertex_maps(self, requests, runner=None, progress=None):
         """Yield ((i, j, stage), vertex_map(i, j, stage)) for each (i, j, stage) of ``requests``, one at a time.
@@ -204,18 +210,19 @@ class CollectionResult:
 
 
 def latent_map(emb_i: np.ndarray, emb_j: np.ndarray, covered: np.ndarray | None = None,
-               trusted: np.ndarray | None = None, kept: np.ndarray | None = None) -> np.ndarray:
+               rows: np.ndarray | None = None, images: np.ndarray | None = None) -> np.ndarray:
     """(n_i,) vertex map i -> j (clean meshes) from the latent embeddings emb_i (n_i, d), emb_j (n_j, d).
 
-    covered : optional (n_j,) bool, the only vertices of j that may be images; trusted : optional (n_i,) bool
-    rows that take kept (t,) instead of their latent image.
+    covered : optional (n_j,) bool, the only vertices of j that may be images; rows (r,) of i take the given
+    images (r,) instead of their latent ones (kept pairwise images, landmarks).
     """
     if covered is None:
-        return latent_p2p(emb_i, emb_j)
-    ids = np.flatnonzero(covered)
-    image = ids[latent_p2p(emb_i, emb_j[ids])]
-    if trusted is not None:
-        image[trusted] = kept
+        image = latent_p2p(emb_i, emb_j)
+    else:
+        ids = np.flatnonzero(covered)
+        image = ids[latent_p2p(emb_i, emb_j[ids])]
+    if rows is not None:
+        image[rows] = images
     return image
 
 
