@@ -129,6 +129,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="a vertex map from shape I to shape J (one 0-based id on J per vertex of I); repeat per edge. "
         "The given edges define the network.",
     )
+    parser.add_argument(
+        "--landmarks",
+        nargs=2,
+        action="append",
+        metavar=("I", "FILE"),
+        help="corresponding vertices of the reference and shape I (full shapes): a text/.npy file of two integer "
+        "columns, reference vertex and its partner on I; repeat per shape. They steer that pair's fit (a mirrored "
+        "shape needs them) and keep their partners at every stage.",
+    )
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
                         help="override a core.Settings parameter, e.g. --set cclb_m=20")
     parser.add_argument("--stages", default=",".join(STAGES), metavar="S[,S...]",
@@ -202,13 +211,26 @@ def _run(args, settings: Settings, stages: list[str], runner, client) -> dict:
                 raise CliError(f"--initial-map {i} {j}: I and J must be shape indices") from exc
             initial[key] = read_ids(Path(file), f"the vertex map {i} -> {j}")
 
+    landmarks = {}
+    for i, file in args.landmarks or []:
+        try:
+            key = (0, int(i))
+        except ValueError as exc:
+            raise CliError(f"--landmarks {i}: I must be a shape index") from exc
+        pairs = read_ids(Path(file), "landmark pairs")
+        if pairs.size % 2:
+            raise CliError(f"{file}: landmark pairs need two columns (reference vertex, vertex on shape {i})")
+        pairs = pairs.reshape(-1, 2)
+        landmarks[key] = (pairs[:, 0], pairs[:, 1])
+
     def progress(fraction, message):
         if not args.quiet:
             print(f"[{100 * fraction:5.1f}%] {message}", file=sys.stderr, flush=True)
 
     start = time.perf_counter()
     result = refine_collection(meshes, roi_faces, partial=args.partial, initial_maps=initial,
-                               settings=settings, progress=progress, names=names, runner=runner)
+                               settings=settings, progress=progress, names=names, runner=runner,
+                               landmarks=landmarks or None)
     requests = [(i, j, stage) for stage in stages for i, j in output_pairs(result, args.pairs)
                 if stage in ("groupwise", "roi") or args.pairs != "all" or (i, j) in result.edges or 0 in (i, j)]
 
@@ -230,7 +252,8 @@ def _run(args, settings: Settings, stages: list[str], runner, client) -> dict:
     summary = {
         "inputs": {"shapes": [str(p) for p in paths], "vertices": vertex_counts,
                    "roi_faces": int(len(roi_faces)), "partial": args.partial,
-                   "initial_maps": sorted(f"{i}->{j}" for i, j in (initial or {}))},
+                   "initial_maps": sorted(f"{i}->{j}" for i, j in (initial or {})),
+                   "landmarks": {str(i): len(ids) for (_, i), (ids, _) in landmarks.items()}},
         "outputs": {"maps.npz": "keys <stage>_<i>_<j> (vertex map i -> j, (N_i,) ids on j), roi_mask_<i>, "
                                 "roi_function_<i>, covered_<i> (partial: reference vertices covered by i)",
                     "pairs": sorted({f"{i}->{j}" for i, j, _ in requests}), "stages": stages},

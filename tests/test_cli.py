@@ -93,3 +93,21 @@ def test_bad_inputs_exit_2_with_a_message_naming_the_file(files, tmp_path, capsy
 def test_runs_as_python_dash_m_core():
     done = subprocess.run([sys.executable, "-m", "core", "--help"], capture_output=True, text=True, check=False)
     assert done.returncode == 0 and "--roi-faces" in done.stdout
+
+
+def test_landmark_pairs_from_a_file_keep_their_partners(files, tmp_path):
+    folder, paths, coll, roi = files
+    ref = coll.shapes[0]
+    mirrored = tmp_path / "mirrored.off"
+    trimesh.Trimesh(ref.vertices * [1.0, -1.0, 1.0], ref.faces[:, ::-1], process=False).export(mirrored)
+    ids = np.array([ref.landmarks[k] for k in ("arm_l", "head", "leg_r")])
+    np.savetxt(tmp_path / "landmarks.txt", np.stack([ids, ids], axis=1), fmt="%d")
+    out = tmp_path / "out"
+    argv = [str(paths[0]), str(paths[1]), str(mirrored), "--roi-faces", str(folder / "roi.txt"), "--out", str(out),
+            "--landmarks", "2", str(tmp_path / "landmarks.txt"), "--quiet", *FAST]
+    assert main(argv) == 0
+    maps = np.load(out / "maps.npz")
+    for stage in STAGES:
+        np.testing.assert_array_equal(maps[f"{stage}_2_0"][ids], ids)
+        np.testing.assert_array_equal(maps[f"{stage}_0_2"][ids], ids)
+    assert json.loads((out / "summary.json").read_text())["inputs"]["landmarks"] == {"2": 3}
