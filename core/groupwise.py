@@ -195,8 +195,10 @@ def consistent_stages(members, refined, local, partial: bool, settings: Settings
     # of the head's truth rows exact after ZoomOut, 30 % after the groupwise stage), and the ROI needs those
     start = {(i, j): refined.on((i, j), samples_roi[i]) for i, j in network}
     # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
-    # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI
-    beta = settings.latent_beta * np.sqrt(roi_share)
+    # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI. A partial
+    # collection keeps the block weak (Settings.latent_beta_partial): a cut ROI's harmonics match the reference's
+    # poorly, and the ROI samples carry the stage's focus there
+    beta = (settings.latent_beta_partial if partial else settings.latent_beta) * np.sqrt(roi_share)
     roi_run = consistent_zoomout(evecs, evals, samples_roi, start, roi_sizes,
                                  ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta,
                                  targets=_targets(network, covered, samples_roi[0]), progress=lambda k: step(k, "roi"))

@@ -85,7 +85,9 @@ class Settings:
         shapes, all vertices: 0.0395 pairwise -> 0.0318 from 20) but blurs near-exact matches (camel 2-cycle
         error 0.764 in one pass, 0.907 from 20; cats' ROI 0.0080 -> 0.0106).
       roi_samples: farthest-point samples of each shape's ROI (the support of its localized harmonics) added
-        to the samples in the roi stage, which pulls the localized maps back there.
+        to the samples in the roi stage, which pulls the localized maps back there and weighs the ROI more in
+        every functional map of that stage (ROI error / sqrt(area), pairwise -> roi with 500 / 1500 / 2000: cats,
+        11 shapes, 0.0080 -> 0.0071 / 0.0059 / 0.0056; cactus, 10 shapes, 0.0070 -> 0.0053 / 0.0045 / 0.0048).
       roi_k_init: first basis size of the roi stage, which runs the same refinement from the pairwise maps with
         the localized harmonics joining the embedding at every size (cats, 5 shapes, ROI error: pairwise 0.0064,
         roi from 40 0.0067, from the groupwise maps 0.0088-0.0106).
@@ -110,6 +112,11 @@ class Settings:
         so 1 weighs a localized and a global function alike there; the paper's unweighted Eq. 7 is
         1 / sqrt(share)). With 10 localized against 90 global latent vectors, 4 lets the localized block
         lead on the ROI, as the paper's single pass at K 40 / M 30 did.
+      latent_beta_partial: latent_beta in a partial collection. There the localized block costs accuracy: a cut
+        ROI's localized harmonics do not correspond to the reference's (ROI error / sqrt(area), 1500 ROI samples:
+        PFARM SPRING0028 pairwise 0.0190, groupwise 0.0159, roi 0.0187 with 4, 0.0159 with 0.25 to 0; 13-2:
+        0.0383, 0.0385, roi 0.0389 with 4, 0.0385 with 0.25), so the roi stage leans on its ROI samples and keeps
+        the block weak.
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """
@@ -153,7 +160,7 @@ class Settings:
     cclb_k_init: int = 0
     cclb_step: int = 5
     cclb_ratio: float = 0.9
-    roi_samples: int = 500
+    roi_samples: int = 1500
     roi_k_init: int = 40
     lmh_complement: int = 40
     lmh_k: int = 20
@@ -165,6 +172,7 @@ class Settings:
     lmh_mass_target: float = 0.95
     cycle_weights: str = "adjacency"
     latent_beta: float = 4.0
+    latent_beta_partial: float = 0.25
     seed: int = 0
 
     def __post_init__(self):
@@ -236,7 +244,8 @@ class Settings:
             raise ValueError(f"Settings.partial_containment must lie in (0, 1], got {self.partial_containment}")
         if not 0 < self.lmh_mass_target < 1:
             raise ValueError(f"Settings.lmh_mass_target must lie in (0, 1), got {self.lmh_mass_target}")
-        for name in ("w_descr", "w_lap", "w_dcomm", "w_orient", "lmh_mu", "lmh_eta", "latent_beta"):
+        for name in ("w_descr", "w_lap", "w_dcomm", "w_orient", "lmh_mu", "lmh_eta", "latent_beta",
+                     "latent_beta_partial"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"Settings.{name} must be a finite weight >= 0, got {value}")

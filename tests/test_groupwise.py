@@ -160,3 +160,11 @@ def test_partial_collection_keeps_near_exact_pairwise_maps():
             faces, bary = result.point_map(i, 0, stage)
             corner = ref.faces[faces[kept]][np.arange(kept.sum()), np.argmax(bary[kept], axis=1)]
             assert (corner == p2p[kept]).all() and np.allclose(bary[kept].max(axis=1), 1.0)
+
+
+def test_partial_localized_weight_is_a_validated_setting():
+    """Settings.latent_beta_partial (the roi stage's localized weight in a partial collection) is a weight >= 0."""
+    assert Settings().latent_beta_partial < Settings().latent_beta
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="latent_beta_partial"):
+            Settings(latent_beta_partial=bad)
