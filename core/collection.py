@@ -45,7 +45,7 @@ def refine_collection(
     shapes,
     roi_faces,
     *,
-    partial: bool = False,
+    partial=False,
     initial_maps: dict | None = None,
     settings: Settings | None = None,
     progress=None,
@@ -58,7 +58,8 @@ def refine_collection(
     """Refine dense correspondences across a collection, most accurately on the reference's ROI.
 
     shapes : list of (vertices (N_i, 3), faces (F_i, 3)); shapes[0] is the reference (full). With
-      ``partial=True`` the instances may be partial scans, all in the reference's length unit.
+      ``partial=True`` the instances may be partial scans, all in the reference's length unit; a list of one
+      bool per shape (False for the reference) says which may be (the others are matched as full shapes).
     roi_faces : (f,) int face ids on shapes[0].
     initial_maps : optional {(i, j): (N_i,) int vertex ids on shape j}; replaces the automatic initial maps,
       and its keys define the network (a connected graph containing the reference).
@@ -88,13 +89,15 @@ def refine_collection(
                          "and one instance")
     n = len(shapes)
     names = _shape_names(names, n)
+    parts = _partial_flags(partial, names)
+    partial = any(parts)
     timings: dict[str, float] = {}
     warnings: list[str] = []
 
     t = time.perf_counter()
     runner = runner or InProcess()
     handles = [runner.share(shape, f"mesh-{i}") for i, shape in enumerate(shapes)]
-    tasks = [Task(prepare_task, (handles[i], names[i], settings, _eigs(settings, partial and i > 0)), f"shape-{i}",
+    tasks = [Task(prepare_task, (handles[i], names[i], settings, _eigs(settings, parts[i])), f"shape-{i}",
                   f"spectrum of {names[i]}") for i in range(n)]
     prepared_handles = runner.run(tasks, lambda count, total, label: report(0.15 * count / total, label))
     prepared, failed = {}, {}
@@ -108,25 +111,25 @@ def refine_collection(
         warnings.extend(value[0].notes)
     area_0 = prepared[0][1].scale ** 2
     members = {
-        i: Member(names[i], c.vertices, c.faces, c.report, spec, (spec.scale**2 / area_0) if partial else 1.0)
+        i: Member(names[i], c.vertices, c.faces, c.report, spec, (spec.scale**2 / area_0) if parts[i] else 1.0)
         for i, (c, spec) in prepared.items()
     }
     cleans = {i: c for i, (c, _) in prepared.items()}
     prepared_handles = {i: prepared_handles[i] for i in prepared}
     roi_0 = reference_roi(roi_faces, members[0], cleans[0])
-    pair_landmarks = _clean_landmarks(landmarks, cleans, names, partial, initial_maps is not None)
+    pair_landmarks = _clean_landmarks(landmarks, cleans, names, parts, initial_maps is not None)
     timings["spectra"] = time.perf_counter() - t
 
     t = time.perf_counter()
     if initial_maps is None:
         edges = [(i, j) for i, j in network_edges(n) if i in members and j in members]
-        initial, refined, covered, edge_status = match_network(members, prepared_handles, edges, partial, settings,
+        initial, refined, covered, edge_status = match_network(members, prepared_handles, edges, parts, settings,
                                                                runner, report, warnings, _disk_cache(cache),
                                                                pair_landmarks)
     else:
         edge_status = {}
         initial = check_initial_maps(initial_maps, members, cleans, n, failed, warnings)
-        refined, covered = refine_given(initial, members, prepared_handles, partial, settings, runner, report,
+        refined, covered = refine_given(initial, members, prepared_handles, parts, settings, runner, report,
                                         warnings)
     timings["pairwise"] = time.perf_counter() - t
     for i in sorted(set(members) - reaching(list(refined), 0)):
@@ -178,7 +181,8 @@ def refine_collection(
     if last_stage != "pairwise":
         t = time.perf_counter()
         report(0.9, "consistent refinement")
-        embeddings, global_cclb, local_cclb = consistent_stages(members, refined, local, partial, settings,
+        parts_in = [parts[i] for i in order]
+        embeddings, global_cclb, local_cclb = consistent_stages(members, refined, local, parts_in, settings,
                                                                 last_stage, roi_share, warnings, covered,
                                                                 lambda f, m: report(0.9 + 0.1 * f, m))
         timings["cclb"] = time.perf_counter() - t
@@ -186,7 +190,7 @@ def refine_collection(
     trusted = [None] * n
     if partial and last_stage != "pairwise":
         for i in range(1, n):
-            if (i, 0) in refined and covered.get(i) is not None:
+            if parts[order[i]] and (i, 0) in refined and covered.get(i) is not None:
                 trusted[i] = trusted_vertices(members[i], members[0], refined[(i, 0)], settings.partial_trust_tol)
     report(1.0, "done")
 
@@ -237,14 +241,26 @@ def lmh_task(prepared, name: str, roi: np.ndarray, settings: Settings, k_global:
                                  k_global)
 
 
-def _clean_landmarks(landmarks, cleans, names, partial: bool, given_maps: bool) -> dict:
+def _partial_flags(partial, names) -> list[bool]:
+    """One bool per shape from refine_collection's ``partial`` (a bool for every instance, or one per shape)."""
+    if isinstance(partial, (bool, np.bool_)):
+        return [False] + [bool(partial)] * (len(names) - 1)
+    flags = list(partial)
+    if len(flags) != len(names) or not all(isinstance(f, (bool, np.bool_)) for f in flags):
+        raise ValueError(f"partial: expected True/False or a list of {len(names)} bools (one per shape), got "
+                         f"{partial!r}")
+    if flags[0]:
+        raise ValueError(f"partial: {names[0]} is the reference, which must be a full shape")
+    return [bool(f) for f in flags]
+
+
+def _clean_landmarks(landmarks, cleans, names, parts: list[bool], given_maps: bool) -> dict:
     """{(i, 0): (ids on clean shape i, ids on the clean reference)} from the user's {(0, i): (ids on the
     reference, ids on shape i)}, checked (landmarks of a failed shape are left out with it)."""
     if not landmarks:
         return {}
-    if partial or given_maps:
-        raise ValueError("landmarks steer the automatic initial maps of full shapes: they cannot be combined with "
-                         + ("partial=True" if partial else "initial_maps"))
+    if given_maps:
+        raise ValueError("landmarks steer the automatic initial maps: they cannot be combined with initial_maps")
     out = {}
     for key, value in landmarks.items():
         if not (isinstance(key, tuple) and len(key) == 2 and key[0] == 0 and isinstance(key[1], (int, np.integer))
@@ -252,6 +268,8 @@ def _clean_landmarks(landmarks, cleans, names, partial: bool, given_maps: bool) 
             raise ValueError(f"landmarks: keys must be (0, i) with i an instance index in [1, {len(names)}), got "
                              f"{key!r}")
         i = int(key[1])
+        if parts[i]:
+            raise ValueError(f"landmarks[{key}]: {names[i]} may be partial; landmarks steer the fit of full shapes")
         try:
             ids_0, ids_i = (np.asarray(v) for v in value)
         except (TypeError, ValueError) as exc:

@@ -148,11 +148,12 @@ def _sample_map(emb_i: np.ndarray, emb_j: np.ndarray, samples_j: np.ndarray, all
     return samples_j[ids[nearest_neighbors(emb_j[ids], emb_i)]]
 
 
-def consistent_stages(members, refined, local, partial: bool, settings: Settings, last_stage: str, roi_share: float,
+def consistent_stages(members, refined, local, parts, settings: Settings, last_stage: str, roi_share: float,
                       warnings: list, covered: dict | None = None, report=None) -> tuple[dict, CCLB, CCLB | None]:
     """The groupwise stage (global harmonics) and, with last_stage "roi", the roi stage (global and localized).
 
-    members : the refined shapes (core.network.Member, shape 0 the reference); refined : their EdgeMaps;
+    members : the refined shapes (core.network.Member, shape 0 the reference); refined : their EdgeMaps; parts :
+    per shape, whether it may be a partial scan (a collection with one is run as a partial collection);
     local : per shape its LocalHarmonics or None (no ROI on it); roi_share : the ROI's share of the reference's
     area; covered : in a partial collection {i: (N_0,) bool} the reference vertices part i covers (its edge
     i -> 0 takes images there only). Returns ({stage: per shape the (N_i, d) latent embedding its dense vertex
@@ -160,13 +161,14 @@ def consistent_stages(members, refined, local, partial: bool, settings: Settings
     report : optional callable(fraction of this step in [0, 1], message), called after every basis size.
     """
     k_final = settings.consistent_k
+    partial = any(parts)
     # partial: near-exact extrinsic maps, which coarser sizes only blur (module docstring)
     sizes = schedule(k_final if partial or not settings.cclb_k_init else min(settings.cclb_k_init, k_final), k_final,
                      settings.cclb_step)
     evecs = [m.spectrum.evecs[:, :k_final] / np.sqrt(m.ratio) for m in members]
     evals = [m.spectrum.evals[:k_final] / m.ratio for m in members]
     samples = [_samples(m.vertices, settings) for m in members]
-    network = cclb_edges(refined, members, partial)
+    network = cclb_edges(refined, members, parts)
     start = {(i, j): refined.on((i, j), samples[i]) for i, j in network}
     # the roi stage's sizes follow the groupwise stage's in the progress fraction
     roi_sizes = schedule(k_final if partial else min(settings.roi_k_init, k_final), k_final, settings.cclb_step)

@@ -135,10 +135,11 @@ def network_edges(n: int) -> list[tuple[int, int]]:
     return sorted(star + chain)
 
 
-def match_network(members, prepared, edges, partial, settings, runner, report, warnings, cache=None, landmarks=None):
+def match_network(members, prepared, edges, parts, settings, runner, report, warnings, cache=None, landmarks=None):
     """Initial and refined vertex maps on every edge with match_pair's chain, one fit per unordered pair.
 
-    prepared : {i: handle of shape i's (CleanMesh, Spectrum)} on ``runner`` (core.executor), which runs one
+    parts : {i: bool} the shapes that may be partial scans (a pair is matched as partial when one of its shapes
+    is). prepared : {i: handle of shape i's (CleanMesh, Spectrum)} on ``runner`` (core.executor), which runs one
     task per pair, the reference's pairs first. Full shapes are prepared once (descriptors and the fit's
     operators, one task per shape) and matched pair by pair; an instance pair's fit starts from the maps
     composed through the reference. In a partial collection the reference is the full shape of its pairs; of
@@ -154,8 +155,9 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
     pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})
     initial, refined, covered, status = {}, EdgeMaps(), {}, {}
     ready = {}
-    if not partial:
-        used = sorted({x for pair in pairs for x in pair})
+    full_pairs = [(i, j) for i, j in pairs if not (parts[i] or parts[j])]
+    if full_pairs:
+        used = sorted({x for pair in full_pairs for x in pair})
         tasks = [Task(_full_shape_task, (prepared[x], settings), f"ready-{x}", f"descriptors of {members[x].name}")
                  for x in used]
         ready = dict(zip(used, runner.run(tasks), strict=True))
@@ -167,8 +169,9 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
 
     # two waves: an instance pair needs its shapes' pairs with the reference (the fit's start, the coverages)
     for wave in ([p for p in pairs if p[0] == 0], [p for p in pairs if p[0] != 0]):
-        tasks, keys, results = [], {}, {}
+        tasks, keys, results, pair_partial = [], {}, {}, {}
         for i, j in wave:
+            partial = parts[i] or parts[j]
             a, b = part_and_full(members, i, j) if partial else (j, i)
             label = f"pairwise maps {members[b].name} <-> {members[a].name}"
             start = None
@@ -189,7 +192,7 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
                 start = fm_to_ref[b].T @ fm_to_ref[a] if a in fm_to_ref and b in fm_to_ref else None
                 # a shape matched to the reference with landmarks may be a mirror image: both orientations
                 both = any((x, 0) in (landmarks or {}) for x in (a, b))
-                if (a, b) in (landmarks or {}):
+                if (a, b) in (landmarks or {}):  # (core.collection refuses landmarks on a partial shape)
                     task = Task(_landmark_pair_task, (prepared[a], prepared[b], settings, landmarks[(a, b)]),
                                 f"edge-{a}-{b}", label)
                 else:
@@ -197,6 +200,7 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
             extra = (None,) if partial else ((landmarks or {}).get((a, b), (None, None)) + (both,))
             keys[(a, b)] = None if cache is None else _edge_key(members[a], members[b], partial, settings, start, extra)
             results[(a, b)] = None if cache is None else _cached_pair(cache.load(keys[(a, b)]))
+            pair_partial[(a, b)] = partial
             if results[(a, b)] is None:
                 tasks.append(task)
         computed = [pair for pair, pm in results.items() if pm is None]
@@ -211,7 +215,7 @@ def match_network(members, prepared, edges, partial, settings, runner, report, w
                 continue
             warnings.extend(w for w in pm.warnings if w not in warnings)
             if b == 0:
-                if partial:
+                if pair_partial[(a, b)]:
                     covered[a] = pm.covered_b
                 else:
                     fm_to_ref[a] = pm.fm_ab
@@ -315,19 +319,19 @@ def check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> di
     return out
 
 
-def refine_given(initial, members, prepared, partial, settings, runner, report, warnings):
+def refine_given(initial, members, prepared, parts, settings, runner, report, warnings):
     """Pairwise refinement of the user's maps, one task per edge on ``runner`` (prepared: {i: handle of shape
     i's (CleanMesh, Spectrum)}): ZoomOut per edge (full shapes); per partial pair (the smaller shape is the
     part; a missing direction is the inversion) the extrinsic refinement or Bidirectional Partial ZoomOut
-    (Settings.partial_refine)."""
+    (Settings.partial_refine). parts : {i: bool} the shapes that may be partial scans."""
     refined, covered = EdgeMaps(), {}
 
     def progress(count, total, label):
         report(0.15 + 0.6 * count / total, label)
 
-    if not partial:
+    edges = sorted(e for e in initial if not (parts[e[0]] or parts[e[1]]))
+    if edges:
         samples = {i: zoomout_samples(m.vertices, settings) for i, m in members.items()}
-        edges = sorted(initial)
         tasks = [Task(_zoomout_task, (initial[(i, j)], prepared[i], prepared[j], samples[i], samples[j], settings),
                       f"edge-{i}-{j}", f"ZoomOut {members[i].name} -> {members[j].name}") for i, j in edges]
         for (i, j), (fm_ji, p2p_ij) in zip(edges, runner.fetch(runner.run(tasks, progress)), strict=True):
@@ -337,8 +341,8 @@ def refine_given(initial, members, prepared, partial, settings, runner, report, 
                 k = settings.zoomout_k_final
                 refined.add_sampled((i, j), fm_ji, members[j].spectrum.evecs[:, :k], members[i].spectrum.evecs[:, :k],
                                     samples[i], p2p_ij)
-        return refined, covered
-    pairs = [part_and_full(members, a, b) for a, b in sorted({(min(i, j), max(i, j)) for i, j in initial})]
+    pairs = [part_and_full(members, a, b) for a, b in sorted({(min(i, j), max(i, j)) for i, j in initial})
+             if parts[a] or parts[b]]
     tasks = []
     for m, f in pairs:
         p2p_mf = initial.get((m, f))
@@ -449,11 +453,12 @@ def compose(maps, path: list[int], n_start: int) -> np.ndarray:
     return image
 
 
-def cclb_edges(refined, members, partial: bool) -> list[tuple[int, int]]:
-    """The vertex-map edges the CCLB networks are built from. In a partial collection only part -> full
-    maps: a map from the full shape into a part is arbitrary where the part has no counterpart, and the
-    functional map it pulls back (part -> full) would tie the latent functions there to noise."""
-    return [(i, j) for i, j in refined if not partial or part_and_full(members, i, j)[0] == i]
+def cclb_edges(refined, members, parts) -> list[tuple[int, int]]:
+    """The vertex-map edges the CCLB networks are built from (parts: per shape, may it be partial). Of a
+    partial pair only the part -> full map: a map from the full shape into a part is arbitrary where the part
+    has no counterpart, and the functional map it pulls back (part -> full) would tie the latent functions
+    there to noise."""
+    return [(i, j) for i, j in refined if not (parts[i] or parts[j]) or part_and_full(members, i, j)[0] == i]
 
 
 __all__ = ["EdgeMaps", "MATCH_ERRORS", "Member", "network_edges"]
