@@ -4,9 +4,11 @@ smooth non-rigid deformation of the part, then nearest vertices.
 Partial scans of a body are often a different body in a different pose and frame than the full template:
 the pair is non-isometric as well as partial, and spectral refinement (partial ZoomOut, Bidirectional
 Partial ZoomOut) on such pairs moves even a near-exact map away (on PFARM, cut-4--13-2 0.008 -> 0.46).
-Extrinsic geometry does not depend on isometry. Part and full shape share one length unit (the partial
-contract of core.match_pair), so a rigid motion (rotation, translation, no scale) brings the part over
-the full shape:
+Extrinsic geometry does not depend on isometry. A part may come in another length unit than the full shape
+(a scan in mm against a reference in m): core.partial estimates the part's scale first (a unit, edge-length or
+searched guess scored by :func:`ransac_rigid` on the part divided by it, refined by :func:`refine_similarity`), so
+that what follows works on the part in the full shape's units, where a rigid motion (rotation, translation) brings
+it over the full shape; the two together are a similarity (rotation, translation, uniform scale):
 
 1. :func:`ransac_rigid` finds it from putative matches (e.g. SHOT nearest neighbours, or an initial map),
    of which a small fraction may be right: the rigid motion of three matches, scored by the matches it
@@ -42,6 +44,46 @@ def rigid_fit(X: np.ndarray, Y: np.ndarray, weights: np.ndarray | None = None) -
     d = 1.0 if np.linalg.det(U @ Vt) >= 0 else -1.0
     R = (U * np.array([1.0, 1.0, d])) @ Vt
     return R, my - R @ mx
+
+
+def similarity_fit(
+    X: np.ndarray, Y: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Scale c > 0, rotation R (3, 3) and translation t (3,) minimising sum w |c R x + t - y|^2 (Umeyama),
+    X, Y (n, 3)."""
+    w = np.ones(len(X)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    mx, my = w @ X, w @ Y
+    Xc, Yc = X - mx, Y - my
+    U, S, Vt = np.linalg.svd((Yc * w[:, None]).T @ Xc)
+    d = 1.0 if np.linalg.det(U @ Vt) >= 0 else -1.0
+    signs = np.array([1.0, 1.0, d])
+    R = (U * signs) @ Vt
+    var_x = float(w @ np.einsum("ij,ij->i", Xc, Xc))
+    c = float(S @ signs) / var_x if var_x > 0 else 1.0
+    return c, R, my - c * R @ mx
+
+
+def refine_similarity(
+    X: np.ndarray, Y: np.ndarray, R: np.ndarray, t: np.ndarray, tau: float, *, n_iter: int = 3,
+    max_change: float = 1.5,
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """A rigid motion (R, t) of putative matches X -> Y (n, 3) refitted as a similarity on the matches it carries
+    within tau, ``n_iter`` times (the inliers of each fit feed the next). Returns (c, R, t, inliers (n,) bool):
+    c R x + t carries x near y; c = 1 and the rigid motion when fewer than 3 matches agree. A fit whose scale
+    leaves [1 / max_change, max_change] is not taken and c is NaN then (shrinking everything into tau carries
+    every match: the degenerate fit of matches that agree with no motion)."""
+    c = 1.0
+    inliers = np.linalg.norm(X @ R.T + t - Y, axis=1) < tau
+    for _ in range(n_iter):
+        if inliers.sum() < 3:
+            break
+        c_new, R_new, t_new = similarity_fit(X[inliers], Y[inliers])
+        if not (np.isfinite(c_new) and 1 / max_change <= c_new <= max_change):
+            return float("nan"), R, t, inliers
+        c, R, t = c_new, R_new, t_new
+        inliers = np.linalg.norm(c * X @ R.T + t - Y, axis=1) < tau
+    return c, R, t, inliers
 
 
 def ransac_rigid(

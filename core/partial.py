@@ -1,8 +1,17 @@
-"""Partial-to-full refinement: rank/slope estimate, partial ZoomOut and Bidirectional Partial ZoomOut.
+"""Partial-to-full refinement: scale estimate, rank/slope estimate, partial ZoomOut and Bidirectional Partial
+ZoomOut, and a data-free confidence of the result.
 
-Shape M is a part (a scan with holes or cut-offs), shape N the full shape, both in one length unit.
-Spectra are unit-area per shape (core.spectra), so eigenvalues are compared in N's units after
-rescaling M's by the area ratio (core.fspm.spectrum_in_full_units).
+Shape M is a part (a scan with holes or cut-offs), shape N the full shape. The part may come in another length
+unit (a scan in mm against a reference in m, an object scaled by 2.5): SHOT's support radius is absolute, so
+match_partial first estimates the part's scale (:func:`estimate_part_scale`: the unit guess, unit conversions and
+the ratio of median edge lengths, else a geometric search between the bounds the areas give, each candidate scored
+by the putative matches one rigid motion carries, its scale refined by a similarity fit on those) and then works on
+a copy of the part divided by it, in N's units; the maps are vertex ids, so they are on the user's vertices as
+ever, and the scale is reported (``diagnostics["scale"]``). Spectra are unit-area per shape (core.spectra), so
+eigenvalues are compared in N's units after rescaling M's by the area ratio (core.fspm.spectrum_in_full_units,
+with M's area in N's units). :func:`map_confidence` scores a finished part -> full map without any truth: the
+share of farthest-point samples of the part whose geodesic distances to the other samples the map keeps (up to
+one scale); :func:`confidence_verdict` turns it into "ok", "suspect" or "failed" with the reason.
 The default refinement of match_partial is extrinsic (core.align: rigid alignment from putative matches,
 smooth deformation, nearest vertices); ``Settings.partial_refine="spectral"`` runs
 seed paper Algorithm 1 instead, with the dossier's reading of its k_N update (§10, §20.1): a partial
@@ -12,16 +21,19 @@ eigenfunction of index a corresponds to a full frequency of about a / slope, hen
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
+import potpourri3d as pp3d
 from scipy.spatial import cKDTree
 
-from .align import deform_part, geodesic_correction, icp_rigid, ransac_rigid
+from .align import deform_part, geodesic_correction, icp_rigid, ransac_rigid, refine_similarity
 from .fspm import descriptor_nn_map, estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
+from .mesh import clean_mesh, p2p_from_user
 from .pairmaps import PairMaps, maps_to_user, prepare_shape
 from .sampling import farthest_point_sampling
 from .settings import Settings
@@ -164,6 +176,8 @@ def extrinsic_refinement(
     n_anchors: int = 60,
     unit: float = 1.0,
     seed: int = 0,
+    samples: np.ndarray | None = None,
+    motion: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> ExtrinsicRefinement:
     """Refine a part -> full map extrinsically (core.align): RANSAC rigid motion from putative matches,
     trimmed ICP, spectral deformation of the part, nearest vertices, then the geodesic correction
@@ -172,12 +186,19 @@ def extrinsic_refinement(
 
     matches_mn: one or more (N_M,) putative part -> full maps (e.g. the initial map and SHOT nearest
     neighbours); their matches at ``n_samples`` farthest-point samples of the part are pooled for RANSAC.
-    tol: RANSAC inlier distance in the vertices' units. Part and full shape must share one length unit.
+    tol: RANSAC inlier distance in the vertices' units. Part and full shape must share one length unit (a part
+    in another unit is divided by its estimated scale first: match_partial). samples: the part's samples (default
+    ``n_samples`` farthest points); motion: (R, t, inliers) of a RANSAC already run on those samples' matches
+    (the scale search's), which is then not run again.
     """
-    samples = farthest_point_sampling(vertices_m, n_samples, seed=seed)
-    X = np.concatenate([vertices_m[samples]] * len(matches_mn))
-    Y = np.concatenate([vertices_n[m[samples]] for m in matches_mn])
-    R, t, inliers = ransac_rigid(X, Y, tol, seed=seed)
+    if samples is None:
+        samples = farthest_point_sampling(vertices_m, n_samples, seed=seed)
+    if motion is None:
+        X = np.concatenate([vertices_m[samples]] * len(matches_mn))
+        Y = np.concatenate([vertices_n[m[samples]] for m in matches_mn])
+        R, t, inliers = ransac_rigid(X, Y, tol, seed=seed)
+    else:
+        R, t, inliers = motion
     tree_n = cKDTree(vertices_n)
     normals_m, normals_n = vertex_normals(vertices_m, faces_m), vertex_normals(vertices_n, faces_n)
     R, t = icp_rigid(
@@ -212,10 +233,10 @@ def extrinsic_refinement(
 
 
 def extrinsic_with_settings(
-    matches_mn: list[np.ndarray], part, full, spec_m: Spectrum, spec_n: Spectrum, settings: Settings
+    matches_mn: list[np.ndarray], part, full, spec_m: Spectrum, spec_n: Spectrum, settings: Settings, **given
 ) -> ExtrinsicRefinement:
     """extrinsic_refinement of part (V_M, F_M) onto full (V_N, F_N) with the Settings' parameters; its
-    lengths are fractions of sqrt(area of the full shape)."""
+    lengths are fractions of sqrt(area of the full shape). ``given``: samples and motion, passed on."""
     return extrinsic_refinement(
         matches_mn,
         *part,
@@ -227,7 +248,218 @@ def extrinsic_with_settings(
         n_anchors=settings.partial_geodesic_anchors,
         unit=spec_n.scale,
         seed=settings.seed,
+        **given,
     )
+
+
+class PartialMatchError(ValueError):
+    """A part that cannot be matched to the full shape (another object?): the message says why. refine_collection
+    reports such a shape failed, with the reason in its warnings."""
+
+
+# length units a scan may come in against its reference (part units per reference unit, and their reciprocals):
+# metric steps, inches, feet
+_UNITS = (10.0, 100.0, 1000.0, 25.4, 2.54, 0.0254, 12.0, 0.3048, 304.8, 30.48, 1 / 0.0254, 1 / 0.3048)
+UNIT_FACTORS = tuple(sorted({round(f, 12) for u in _UNITS for f in (u, 1.0 / u)}))
+
+
+@dataclass(frozen=True)
+class ScaleEstimate:
+    """The part's length unit against the full shape's: the part's vertices / ``scale`` are in the full shape's units.
+
+    source: "given" (Settings.partial_scale), "unit" (the same unit), "unit conversion", "edge length" (ratio of
+    median edge lengths) or "search"; candidates: (scale tried, the share of matches its RANSAC carries, the scale its
+    similarity fit gives) in the order tried; inlier_fraction and consistent (its fitted scale agrees with it)
+    of the chosen one; samples (n,): the part samples the RANSACs ran on; motion: (R, t, inliers) of that
+    RANSAC on the samples divided by ``scale`` (None when the scale is not exactly a candidate tried);
+    descriptors: the part's SHOT at ``scale`` on every vertex when the search computed it (the unit guess), else None.
+    """
+
+    scale: float
+    source: str
+    candidates: list[tuple[float, float, float]]
+    inlier_fraction: float
+    consistent: bool
+    samples: np.ndarray
+    motion: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    descriptors: np.ndarray | None = None
+
+
+def median_edge(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Median length of the triangles' edges (each interior edge counted twice)."""
+    return float(np.median(np.linalg.norm(vertices[faces[:, [1, 2, 0]]] - vertices[faces], axis=2)))
+
+
+def scale_bounds(area_part: float, area_full: float, min_area: float) -> tuple[float, float]:
+    """(lowest, highest) plausible scale of a part of area ``area_part`` (its units) against a full shape of area
+    ``area_full``: a part covers at most the whole full shape (with 20 % slack for a scan of a larger subject)
+    and at least ``min_area`` of it."""
+    ratio = math.sqrt(area_part / area_full)
+    return 0.8 * ratio, ratio / math.sqrt(min_area)
+
+
+def estimate_part_scale(
+    vertices_m: np.ndarray,
+    faces_m: np.ndarray,
+    vertices_n: np.ndarray,
+    faces_n: np.ndarray,
+    descr_n: np.ndarray,
+    *,
+    area_m: float,
+    area_n: float,
+    radius: float,
+    tol: float,
+    settings: Settings,
+    name: str = "part",
+) -> ScaleEstimate:
+    """The scale of part M against full shape N (part units per full unit), before descriptors are compared.
+
+    Candidates, in order: the same unit (unless below :func:`scale_bounds`), unit conversions (mm, cm, m, inch,
+    foot) and the ratio of median edge lengths (a scan cut from a copy of the reference keeps its sampling), these
+    only inside the bounds.
+    A candidate c is scored on the part's samples divided by c: SHOT (radius in N's units, as ``descr_n``) ->
+    nearest descriptors of N -> ``ransac_rigid`` (inlier distance ``tol``) -> a similarity refitted on its
+    inliers (core.align.refine_similarity), whose scale says what c should have been. A guess whose fit agrees
+    (within Settings.partial_scale_unit_agree for a unit, a scan of another subject or pose fits a few per cent
+    off; Settings.partial_scale_agree otherwise) and carries at least Settings.partial_scale_accept of the
+    matches is taken at once: exactly for a unit, the fitted scale for the edge ratio. Otherwise a geometric
+    search between the bounds (ratio Settings.partial_scale_step) is scored too and the best agreeing candidate
+    (most inliers) gives its scale (fitted, but for a unit). ``consistent`` False: none agrees (match_partial then
+    raises PartialMatchError). Settings.partial_scale > 0 skips all this.
+    """
+    samples = farthest_point_sampling(vertices_m, settings.partial_align_samples, seed=settings.seed)
+    if settings.partial_scale > 0:
+        return ScaleEstimate(float(settings.partial_scale), "given", [], float("nan"), True, samples, None, None)
+    lo, hi = scale_bounds(area_m, area_n, settings.partial_scale_min_area)
+    agree = {"unit": math.log1p(settings.partial_scale_unit_agree), "other": math.log1p(settings.partial_scale_agree)}
+    tried: list[dict] = []
+
+    def evaluate(c: float, source: str) -> dict:
+        X = vertices_m[samples] / c
+        if source == "unit":  # the likeliest guess: every vertex's descriptor, which match_partial needs anyway
+            full = shot(vertices_m, faces_m, radius=radius, n_bins=settings.shot_bins, name=name)
+            descr = full[samples]
+        else:
+            full = None
+            descr = shot(vertices_m / c, faces_m, radius=radius, n_bins=settings.shot_bins, query=samples, name=name)
+        Y = vertices_n[descriptor_nn_map(descr, descr_n)]
+        R, t, inliers = ransac_rigid(X, Y, tol, seed=settings.seed)
+        sigma, _, _, _ = refine_similarity(X, Y, R, t, tol)
+        fraction = float(inliers.mean())
+        band = agree["unit" if source in ("unit", "unit conversion") else "other"]
+        agrees = bool(np.isfinite(sigma) and abs(math.log(sigma)) <= band and fraction >= settings.partial_fail_inliers)
+        out = {"c": c, "source": source, "fraction": fraction, "fitted": c / sigma if np.isfinite(sigma) else c,
+               "sigma": sigma, "agrees": agrees, "motion": (R, t, inliers), "descriptors": full}
+        tried.append(out)
+        return out
+
+    def near_tried(c: float, rel: float) -> bool:
+        return any(abs(math.log(c / x["c"])) < math.log1p(rel) for x in tried)
+
+    def estimate(best: dict, source: str) -> ScaleEstimate:
+        # a unit (the same or a conversion) is kept as it is: the fit of a scan of another subject or pose is off
+        # by several per cent (PFARM: 0.86-1.17), and a unit is the likelier explanation
+        exact = best["source"] in ("unit", "unit conversion")
+        scale = best["c"] if exact else best["fitted"]
+        return ScaleEstimate(
+            float(scale),
+            source if exact or source == "search" else f"{source}, refined by the fit",
+            [(x["c"], x["fraction"], x["fitted"]) for x in tried],
+            best["fraction"],
+            bool(best["agrees"]),
+            samples,
+            best["motion"] if exact else None,
+            best["descriptors"] if exact else None,
+        )
+
+    guesses = [(1.0, "unit")] if lo <= 1.0 else []  # a part in the same unit may be a small one
+    guesses += [(f, "unit conversion") for f in UNIT_FACTORS if lo <= f <= hi]
+    edge = median_edge(vertices_m, faces_m) / median_edge(vertices_n, faces_n)
+    if lo <= edge <= hi:
+        guesses.append((edge, "edge length"))
+    for c, source in guesses:
+        if near_tried(c, 0.02):
+            continue
+        x = evaluate(c, source)
+        if x["agrees"] and x["fraction"] >= settings.partial_scale_accept:
+            return estimate(x, source)
+    n_grid = max(2, int(math.ceil(math.log(hi / lo) / math.log(settings.partial_scale_step))) + 1)
+    for c in np.geomspace(lo, hi, n_grid):
+        if not near_tried(float(c), 0.5 * (settings.partial_scale_step - 1)):
+            evaluate(float(c), "search")
+    agreeing = [x for x in tried if x["agrees"]] or tried
+    best = max(agreeing, key=lambda x: x["fraction"])
+    return estimate(best, best["source"])
+
+
+def map_confidence(
+    vertices_m: np.ndarray,
+    faces_m: np.ndarray,
+    vertices_n: np.ndarray,
+    faces_n: np.ndarray,
+    p2p_mn: np.ndarray,
+    *,
+    n_samples: int = 40,
+    tol: float = 0.25,
+    seed: int = 0,
+) -> dict:
+    """A data-free confidence of a part -> full vertex map p2p_mn (N_M,) (ids on N), clean meshes M and N.
+
+    ``n_samples`` farthest-point samples of the part and their images: heat-method geodesic distances among the
+    samples on M and among the images on N; one scale (the median ratio) brings M's to N's, so any unit and any
+    near-isometric deformation keep them. A sample is consistent when the median over the other samples of
+    |d_N - s d_M| / (s d_M + 10 % of their median) is at most ``tol``; a cut rarely shortens a part's geodesics
+    much, a wrong map (another object, a mirrored or misplaced match) breaks them. Returns {"confidence": share of
+    consistent samples in [0, 1], "geodesic_scale": s (N units per M unit), "distortion": median of the samples'
+    deviations, "samples": count}.
+    """
+    k = min(int(n_samples), len(vertices_m))
+    samples = farthest_point_sampling(vertices_m, k, seed=seed)
+    images = np.asarray(p2p_mn)[samples]
+    solver_m = pp3d.MeshHeatMethodDistanceSolver(vertices_m, faces_m)
+    solver_n = pp3d.MeshHeatMethodDistanceSolver(vertices_n, faces_n)
+    geo_m = np.stack([solver_m.compute_distance(int(v))[samples] for v in samples])
+    geo_n = np.stack([solver_n.compute_distance(int(v))[images] for v in images])
+    valid = ~np.eye(k, dtype=bool) & np.isfinite(geo_m) & np.isfinite(geo_n) & (geo_m > 0)
+    if valid.sum() < k:
+        return {"confidence": 0.0, "geodesic_scale": float("nan"), "distortion": float("inf"), "samples": k}
+    scale = float(np.median(geo_n[valid] / geo_m[valid]))
+    expected = scale * geo_m
+    floor = 0.1 * float(np.median(expected[valid]))
+    deviation = np.where(valid, np.abs(geo_n - expected) / (expected + floor), np.nan)
+    per_sample = np.nanmedian(deviation, axis=1)
+    return {
+        "confidence": float(np.mean(per_sample <= tol)),
+        "geodesic_scale": scale,
+        "distortion": float(np.median(per_sample)),
+        "samples": k,
+    }
+
+
+def user_map_confidence(part, full, p2p_user: np.ndarray, *, settings: Settings, names=("part", "full")) -> dict:
+    """:func:`map_confidence` of a part -> full map given on the user's meshes (part, full: (vertices, faces)),
+    on their clean copies (core.mesh.clean_mesh) as the matching saw them."""
+    clean_m = clean_mesh(*part, names[0])
+    clean_n = clean_mesh(*full, names[1])
+    p2p = p2p_from_user(np.asarray(p2p_user, dtype=np.int64), clean_m, clean_n)
+    return map_confidence(clean_m.vertices, clean_m.faces, clean_n.vertices, clean_n.faces, p2p,
+                          n_samples=settings.partial_confidence_samples, tol=settings.partial_confidence_tol,
+                          seed=settings.seed)
+
+
+def confidence_verdict(info: dict, settings: Settings, name: str = "part") -> tuple[str, str]:
+    """("ok" | "suspect" | "failed", reason) for a :func:`map_confidence` result: failed below
+    Settings.partial_fail_confidence (the part is not matched: another object?), suspect below
+    Settings.partial_suspect_confidence."""
+    conf = info["confidence"]
+    share = f"{100 * conf:.0f} % of {info['samples']} sample points keep their geodesic distances through the map"
+    if conf < settings.partial_fail_confidence:
+        return "failed", (f"{name}: could not be matched to the reference: only {share} (below "
+                          f"{100 * settings.partial_fail_confidence:.0f} %; a scan of another object?)")
+    if conf < settings.partial_suspect_confidence:
+        return "suspect", (f"{name}: doubtful match: only {share} (below "
+                           f"{100 * settings.partial_suspect_confidence:.0f} %); check it")
+    return "ok", ""
 
 
 def covered_vertices(
@@ -248,13 +480,17 @@ def covered_vertices(
 def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     """Vertex maps between a part a and a full shape b (core.match_pair with partial=True).
 
-    Chain: spectra; SHOT with one absolute radius (from b's area) on both; the initial map part -> full
+    Chain: spectra; the part's scale (:func:`estimate_part_scale`; from there on the part is a copy divided by
+    it, in b's units); SHOT with one absolute radius (from b's area) on both; the initial map part -> full
     (``settings.partial_init``: SHOT nearest neighbours; FSPM, falling back to descriptor_nn when it fails its
     sanity check; or descriptor_nn, SHOT nearest neighbours refined by partial ZoomOut); then
     ``settings.partial_refine``: "extrinsic" (RANSAC rigid alignment from the initial map's and SHOT's
     matches, ICP, spectral deformation, nearest vertices) or "spectral" (inversion full -> part and
-    Bidirectional Partial ZoomOut). Returns PairMaps with covered_b and diagnostics (rank, slope, area
-    ratio, initialiser, FSPM verdict, alignment inlier fraction).
+    Bidirectional Partial ZoomOut). Returns PairMaps with covered_b and diagnostics (scale, its source and
+    candidates, rank, slope, area ratio in b's units, initialiser, FSPM verdict, alignment inlier fraction, the
+    map's confidence (:func:`map_confidence`) and verdict ("ok", "suspect" or "failed"; a warning says why). A
+    part that cannot be matched at all raises PartialMatchError: no scale agrees with its descriptor matches
+    (:func:`estimate_part_scale`).
     """
     timings: dict[str, float] = {}
     t = time.perf_counter()
@@ -266,13 +502,43 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
 
     t = time.perf_counter()
     radius = settings.shot_radius_rel * spec_b.scale
-    descr_a = shot(Va, Fa, radius=radius, n_bins=settings.shot_bins, name=names[0])
+    tol = settings.partial_align_tol * spec_b.scale
     descr_b = shot(Vb, Fb, radius=radius, n_bins=settings.shot_bins, name=names[1])
+    t_scale = time.perf_counter()
+    est = estimate_part_scale(
+        Va, Fa, Vb, Fb, descr_b, area_m=spec_a.scale**2, area_n=spec_b.scale**2, radius=radius, tol=tol,
+        settings=settings, name=names[0],
+    )
+    timings["scale"] = time.perf_counter() - t_scale
+    if not est.consistent:
+        best = max(est.candidates, key=lambda x: x[1])
+        raise PartialMatchError(
+            f"{names[0]}: could not be matched to {names[1]}: no scale of it agrees with its descriptor matches (at "
+            f"best {best[1]:.0%} of them agree with one motion, at scale {best[0]:.3g}; a scan of another object?)"
+        )
+    if est.scale != 1.0:
+        # a copy of the part in the full shape's units; the maps are vertex ids, so nothing else changes
+        Va = Va / est.scale
+        spec_a = dataclasses.replace(spec_a, scale=spec_a.scale / est.scale)
+    descr_a = est.descriptors
+    if descr_a is None:
+        descr_a = shot(Va, Fa, radius=radius, n_bins=settings.shot_bins, name=names[0])
     descr_nn = descriptor_nn_map(descr_a, descr_b)
-    timings["descriptors"] = time.perf_counter() - t
+    timings["descriptors"] = time.perf_counter() - t - timings["scale"]
 
     t = time.perf_counter()
-    diagnostics: dict = {"initialiser": settings.partial_init, "refinement": settings.partial_refine}
+    diagnostics: dict = {
+        "initialiser": settings.partial_init,
+        "refinement": settings.partial_refine,
+        "scale": est.scale,
+        "scale_source": est.source,
+        "scale_candidates": est.candidates,
+        "scale_inliers": est.inlier_fraction,
+    }
+    if est.source not in ("unit", "given"):
+        warnings.append(f"{names[0]}: in other units than {names[1]}: scale {est.scale:.4g} ({est.source}); "
+                        "matched by a similarity (rotation, translation and that scale)")
+
     initial_ab = descr_nn if settings.partial_init == "descriptor" else None
     if settings.partial_init == "fspm":
         ev_a, phi_a, m_a = spectrum_in_full_units(spec_a, spec_b)
@@ -306,7 +572,9 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     rank = part_rank(spec_a, spec_b, settings.partial_k_full)
     if settings.partial_refine == "extrinsic":
         matches = [initial_ab] if settings.partial_init == "descriptor" else [initial_ab, descr_nn]
-        ext = extrinsic_with_settings(matches, (Va, Fa), (Vb, Fb), spec_a, spec_b, settings)
+        reuse = settings.partial_init == "descriptor" and est.motion is not None
+        ext = extrinsic_with_settings(matches, (Va, Fa), (Vb, Fb), spec_a, spec_b, settings, samples=est.samples,
+                                      motion=est.motion if reuse else None)
         refined_ab, refined_ba = ext.p2p_mn, ext.p2p_nm
         k_a = max(min(rank, spec_a.k), 1)
         fm_ab = fm_from_p2p(refined_ba, spec_a.evecs[:, :k_a], spec_b.evecs[:, : settings.partial_k_full], spec_b.mass)
@@ -341,6 +609,15 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
         initial_coverage=float(hit.mean()),
         covered_fraction=float(covered.mean()),
     )
+    if settings.partial_confidence_samples > 0:
+        t = time.perf_counter()
+        confidence = map_confidence(Va, Fa, Vb, Fb, refined_ab, n_samples=settings.partial_confidence_samples,
+                                    tol=settings.partial_confidence_tol, seed=settings.seed)
+        verdict, reason = confidence_verdict(confidence, settings, names[0])
+        diagnostics.update(confidence=confidence["confidence"], confidence_info=confidence, verdict=verdict)
+        if reason:
+            warnings.append(reason)
+        timings["confidence"] = time.perf_counter() - t
     if abs(slope - area_ratio) > 0.5 * area_ratio:
         warnings.append(
             f"{names[0]}: rank slope {slope:.2f} far from the area ratio {area_ratio:.2f} "

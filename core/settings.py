@@ -45,7 +45,34 @@ class Settings:
         nearest vertices) or "spectral" (Bidirectional Partial ZoomOut, seed Alg. 1). Real scans are
         another body in another pose than the template; Alg. 1 then moves even a near-exact start away
         (PFARM cut-4--13-2: 0.008 -> 0.46), while the extrinsic refinement does not assume isometry.
-        It needs the part and the full shape in one length unit (as the rank estimate does), no common frame.
+        It needs no common frame; a part in another length unit is divided by its estimated scale first.
+      partial_scale: the part's length unit against the full shape's (part units per full unit: 1000 for a scan
+        in mm against a reference in m); 0 (default) estimates it (core.partial.estimate_part_scale: the same
+        unit, unit conversions, the ratio of median edge lengths, else a search, each scored by the SHOT matches
+        one rigid motion carries on the part divided by it, refined by a similarity fit). SHOT's radius is
+        absolute, so descriptors are compared only after. The scale is in the pair's diagnostics.
+      partial_scale_min_area: smallest share of the full shape's area a part in other units may cover; with the
+        full cover it bounds the scales tried (sqrt(area ratio) x [0.8, 1 / sqrt(this)]; the same unit is tried
+        for smaller parts too). Much smaller, a part fits inside SHOT's support and RANSAC's tolerance and every
+        motion seems to agree.
+      partial_scale_step: ratio of consecutive scales of the search.
+      partial_scale_agree: a candidate scale agrees with its matches when the similarity fitted to them moves
+        it by at most this share, and they carry at least partial_fail_inliers.
+      partial_scale_unit_agree: the same for a unit (the same unit or a conversion), which is then kept exactly: a
+        scan of another subject or pose fits a few per cent off (PFARM, same unit: 0.86-1.17).
+      partial_scale_accept: share of the part's sampled matches an agreeing guess (a unit, the edge ratio) must
+        carry to be taken without the search (PFARM at its unit: 12-42 %; another object: 2 %). A part none of
+        whose scales agrees is not matched (core.partial.PartialMatchError).
+      partial_confidence_samples: samples of the data-free confidence of a finished part -> full map
+        (core.partial.map_confidence: the share of samples whose geodesic distances the map keeps); 0: off.
+      partial_confidence_tol: the median relative geodesic deviation a consistent sample may have.
+      partial_suspect_confidence, partial_fail_confidence: below these confidences the match's verdict is
+        "suspect" or "failed" (diagnostics "verdict", with a warning that says why; the add-on writes a suspect
+        target and marks it so, and writes nothing on a failed one). A part none of whose scales agrees with its
+        descriptor matches is not matched at all (core.partial.PartialMatchError; refine_collection reports the
+        shape failed).
+      partial_fail_inliers: the least share of a part's sampled matches one motion must carry for its scale to
+        agree (another object: 2 %; PFARM scans 12-42 %, Suzanne's half 70 %).
       partial_align_tol: RANSAC inlier distance, a fraction of sqrt(area of the full shape).
       partial_align_samples: farthest-point samples of the part whose matches feed RANSAC and ICP.
       partial_deform_sizes: part eigenfunction counts of the deformation's coarse-to-fine steps.
@@ -142,6 +169,17 @@ class Settings:
     partial_refine: str = "extrinsic"
     partial_align_tol: float = 0.05
     partial_align_samples: int = 1000
+    partial_scale: float = 0.0
+    partial_scale_min_area: float = 0.05
+    partial_scale_step: float = 1.25
+    partial_scale_agree: float = 0.1
+    partial_scale_unit_agree: float = 0.25
+    partial_scale_accept: float = 0.06
+    partial_confidence_samples: int = 40
+    partial_confidence_tol: float = 0.25
+    partial_suspect_confidence: float = 0.6
+    partial_fail_confidence: float = 0.3
+    partial_fail_inliers: float = 0.05
     partial_deform_sizes: tuple[int, ...] = (4, 8, 12, 16, 20, 30)
     partial_geodesic_anchors: int = 60
     shot_radius_rel: float = 0.12
@@ -215,6 +253,20 @@ class Settings:
             raise ValueError(f"Settings.partial_geodesic_anchors must be >= 0, got {self.partial_geodesic_anchors}")
         if not (np.isfinite(self.partial_trust_tol) and self.partial_trust_tol >= 0):
             raise ValueError(f"Settings.partial_trust_tol must be >= 0, got {self.partial_trust_tol}")
+        if not (np.isfinite(self.partial_scale) and self.partial_scale >= 0):
+            raise ValueError(f"Settings.partial_scale must be 0 (estimate) or a scale > 0, got {self.partial_scale}")
+        if not 0 < self.partial_scale_min_area <= 1:
+            raise ValueError(f"Settings.partial_scale_min_area must lie in (0, 1], got {self.partial_scale_min_area}")
+        if not (np.isfinite(self.partial_scale_step) and self.partial_scale_step > 1):
+            raise ValueError(f"Settings.partial_scale_step must be > 1, got {self.partial_scale_step}")
+        for name in ("partial_scale_agree", "partial_scale_unit_agree", "partial_scale_accept",
+                     "partial_confidence_tol", "partial_suspect_confidence", "partial_fail_confidence",
+                     "partial_fail_inliers"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"Settings.{name} must be >= 0, got {getattr(self, name)}")
+        if self.partial_confidence_samples < 0 or self.partial_confidence_samples == 1:
+            raise ValueError(f"Settings.partial_confidence_samples must be 0 (off) or >= 2, got "
+                             f"{self.partial_confidence_samples}")
         if not (np.isfinite(self.partial_align_tol) and self.partial_align_tol > 0):
             raise ValueError(f"Settings.partial_align_tol must be > 0, got {self.partial_align_tol}")
         if not self.partial_deform_sizes or min(self.partial_deform_sizes) < 1:

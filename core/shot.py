@@ -173,6 +173,7 @@ def shot(
     n_bins: int = 16,
     min_neighbors: int = 10,
     normals=None,
+    query=None,
     name: str = "shape",
 ) -> np.ndarray:
     """SHOT descriptor of every vertex, (N, 32 * n_bins) float64, rows of unit norm (or zero).
@@ -186,6 +187,8 @@ def shot(
     min_neighbors : vertices with fewer neighbours in the ball (itself excluded) get a zero row
     normals : (N, 3) vertex normals; default: area-weighted face normals. The sign of the LRF's z axis and
               every cosine depend on them, so they must be consistently oriented.
+    query : optional (Q,) vertex ids: describe only those (their neighbours are still every vertex), returning
+            (Q, 32 * n_bins) rows equal to those rows of the full result (a scale search describes samples only)
     """
     vertices, faces = validate_mesh(vertices, faces, name)
     radius_rel = _positive(radius_rel, "radius_rel", name)
@@ -200,20 +203,24 @@ def shot(
         raise MeshError(f"{name}: the surface has zero area, SHOT has no support radius")
     if radius is None:
         radius = radius_rel * np.sqrt(total_area)
+    ids = np.arange(n) if query is None else np.asarray(query, dtype=np.int64).reshape(-1)
+    if len(ids) and (ids.min() < 0 or ids.max() >= n):
+        raise MeshError(f"{name}: SHOT query ids must lie in [0, {n})")
     tree = cKDTree(vertices)
     # chunks of consecutive query vertices holding at most _PAIR_BUDGET pairs (or one vertex)
-    counts = tree.query_ball_point(vertices, radius, return_length=True, workers=-1)
+    counts = tree.query_ball_point(vertices[ids], radius, return_length=True, workers=-1)
     cumulative = np.concatenate([[0], np.cumsum(counts)])
-    out = np.zeros((n, N_VOLUMES * n_bins))
+    n_query = len(ids)
+    out = np.zeros((n_query, N_VOLUMES * n_bins))
     start = 0
-    while start < n:
+    while start < n_query:
         stop = max(start + 1, int(np.searchsorted(cumulative, cumulative[start] + _PAIR_BUDGET, side="right")) - 1)
-        found = cKDTree(vertices[start:stop]).sparse_distance_matrix(tree, radius, output_type="ndarray")
+        found = cKDTree(vertices[ids[start:stop]]).sparse_distance_matrix(tree, radius, output_type="ndarray")
         # the vertex itself (and any duplicate of it) has no direction: it votes nowhere
         found = found[found["v"] > 0]
         rows, cols = found["i"].astype(np.int64), found["j"].astype(np.int64)
         # np.take gathers rows several times faster than fancy indexing on numpy 1.26
-        delta = np.take(vertices, cols, axis=0) - np.take(vertices, start + rows, axis=0)
+        delta = np.take(vertices, cols, axis=0) - np.take(vertices, ids[start + rows], axis=0)
         pairs = _Pairs(rows, delta, found["v"], np.take(area, cols), np.take(normals, cols, axis=0), stop - start)
         hist = _histograms(pairs, _local_frames(pairs, radius), radius, n_bins)
         norm = np.linalg.norm(hist, axis=1)

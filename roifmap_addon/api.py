@@ -5,13 +5,15 @@ A run has three steps, which :func:`refine_and_transfer` chains for scripts:
   solve(job, progress) -> arrays            core.refine_collection (in this process; the modal operator runs the
                                             same in a worker process through :class:`WorkerRun`)  (solver.py)
   apply(job, arrays) -> RunReport           write the outputs of every target, restore the mode   (writing.py)
-Other entry points: set_roi_from_selection / set_roi_from_vertex_group / roi_faces / select_roi / clear_roi
-(roi.py), transfer_attribute (transfer.py: carry any vertex group, point attribute or face data of the reference
-through the refined maps, interpolated through the point maps, Replace / Add / Max / Mix), export_maps, load_maps and
-loaded_maps (maps_io.py: the command line's maps.npz, out and in, to drive transfer_attribute), clear_results and
-last_result (writing.py), show_colormap (with view_state, restore_view and showing, which put back what it changed)
-and contact_sheet (qa.py); the outputs' names and the core's settings in options.py, RoifmapError and the reports in
-report.py.
+Other entry points: set_roi_from_selection / set_roi_from_vertex_group / roi_faces / select_roi / clear_roi, and
+the reference's named ROIs: roi_names / add_roi / rename_roi / remove_roi / active_roi / check_roi_name (roi.py:
+every ROI is transferred in one run sharing the pairwise stage; the first writes the usual outputs, the others
+'<output>.<name>'), transfer_attribute (transfer.py: carry any vertex group, point attribute or face data of the
+reference through the refined maps, interpolated through the point maps, Replace / Add / Max / Mix), export_maps,
+load_maps and loaded_maps (maps_io.py: the command line's maps.npz, out and in, to drive transfer_attribute),
+clear_results and last_result (writing.py), show_colormap (with view_state, restore_view and showing, which put
+back what it changed) and contact_sheet (qa.py); the outputs' names and the core's settings in options.py,
+RoifmapError and the reports in report.py.
 
 This module only gathers those names, so that ``from roifmap_addon import api`` is the one import scripts need.
 Objects are named in every message. A Job holds names and session ids, never Blender objects, so it stays
@@ -30,13 +32,27 @@ from .maps_io import LoadedMaps, MapLink, export_maps, forget_loaded_maps, load_
 from .options import OUTPUT_STAGES, OutputOptions, make_settings
 from .qa import contact_sheet, restore_view, show_colormap, showing, view_state
 from .report import RoifmapError, RunReport, TargetReport
-from .roi import clear_roi, roi_faces, select_roi, set_roi_from_selection, set_roi_from_vertex_group
+from .roi import (
+    DEFAULT_ROI,
+    active_roi,
+    add_roi,
+    check_roi_name,
+    clear_roi,
+    remove_roi,
+    rename_roi,
+    roi_faces,
+    roi_names,
+    select_roi,
+    set_roi_from_selection,
+    set_roi_from_vertex_group,
+)
 from .solver import CANCEL_GRACE_S, ROOT_PACKAGE, WorkerRun, cache_dir, solve
 from .transfer import transfer_attribute
 from .writing import RunResult, apply, clear_results, last_result
 
 __all__ = [
     "CANCEL_GRACE_S",
+    "DEFAULT_ROI",
     "OUTPUT_STAGES",
     "ROOT_PACKAGE",
     "Job",
@@ -48,8 +64,11 @@ __all__ = [
     "RunResult",
     "TargetReport",
     "WorkerRun",
+    "active_roi",
+    "add_roi",
     "apply",
     "cache_dir",
+    "check_roi_name",
     "clear_results",
     "clear_roi",
     "contact_sheet",
@@ -62,8 +81,11 @@ __all__ = [
     "make_settings",
     "prepare",
     "refine_and_transfer",
+    "remove_roi",
+    "rename_roi",
     "restore_view",
     "roi_faces",
+    "roi_names",
     "select_roi",
     "set_roi_from_selection",
     "set_roi_from_vertex_group",
@@ -79,10 +101,10 @@ __all__ = [
 def refine_and_transfer(
     reference, targets, *, settings=None, partial: bool = False, outputs: OutputOptions | None = None, progress=None
 ) -> RunReport:
-    """Refine the correspondences of `reference` and `targets` (mesh objects) around the reference's stored ROI
-    and write the outputs (OutputOptions) on every shape. Blocking. settings: None, a dict of core.Settings
-    overrides, or a core.Settings. progress(fraction, message) may raise core.Cancelled to stop (nothing is
-    written, the exception propagates)."""
+    """Refine the correspondences of `reference` and `targets` (mesh objects) around each of the reference's stored
+    ROIs (roi_names; they share the pairwise stage) and write the outputs (OutputOptions) on every shape. Blocking.
+    settings: None, a dict of core.Settings overrides, or a core.Settings. progress(fraction, message) may raise
+    core.Cancelled to stop (nothing is written, the exception propagates)."""
     start = time.perf_counter()
     job = prepare(reference, targets, settings=settings, partial=partial, outputs=outputs)
     arrays = solve(job, progress)

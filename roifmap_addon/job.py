@@ -4,15 +4,25 @@ session ids and arrays, no Blender references, so it stays valid across undo whi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import bpy
 import numpy as np
 
 from .. import core
-from . import mesh_io, results
+from . import mesh_io, results, roi
 from .options import OutputOptions, make_settings
 from .report import RoifmapError, require_mesh
+
+
+@dataclass
+class ExtraRoi:
+    """A ROI of the reference after the first: refined on its own (sharing the pairwise stage) and written as
+    OutputOptions.roi_outputs(name). triangles (R,) ids on the reference's triangles; vertices (N_0,) bool."""
+
+    name: str
+    triangles: np.ndarray
+    vertices: np.ndarray
 
 
 @dataclass
@@ -44,6 +54,8 @@ class Job:
     warnings: list[str] = field(default_factory=list)
     cleaned: dict[str, list[str]] = field(default_factory=dict)
     reference_triangle_face: np.ndarray | None = None  # (T_0,) the polygon of each reference triangle
+    roi_name: str = roi.DEFAULT_ROI
+    extra_rois: list[ExtraRoi] = field(default_factory=list)
 
 
 def clashes(obj, outputs: OutputOptions) -> list[str]:
@@ -66,6 +78,7 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
     outputs = outputs or OutputOptions()
     outputs.check()
     require_mesh(reference, "reference")
+    outputs = _with_roi_names(reference, outputs)
     targets = list(targets)
     if not targets:
         raise RoifmapError("no target meshes: add the meshes to refine against the reference")
@@ -152,7 +165,36 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
         warnings=warnings,
         cleaned=cleaned,
         reference_triangle_face=tri_polys[0],
+        roi_name=(roi.roi_names(reference) or [roi.DEFAULT_ROI])[0],
+        extra_rois=_extra_rois(reference, tri_polys[0], shapes[0][1], len(shapes[0][0])),
     )
+
+
+def _with_roi_names(reference, outputs: OutputOptions) -> OutputOptions:
+    """`outputs` with the names of the reference's ROIs after the first (their outputs are checked and written
+    with the others); RoifmapError for a ROI name that would make an output name too long."""
+    names = roi.roi_names(reference)
+    for name in names[1:]:
+        roi.check_roi_name(name, outputs)
+    outputs = replace(outputs, extra_rois=tuple(names[1:]))
+    outputs.check()
+    return outputs
+
+
+def _extra_rois(reference, tri_poly: np.ndarray, triangles: np.ndarray, n_vertices: int) -> list[ExtraRoi]:
+    """The reference's ROIs after the first, on its triangles; RoifmapError naming one that has no faces."""
+    out = []
+    for name, flags in roi.run_rois(reference)[1:]:
+        if flags is None or not flags.any():
+            raise RoifmapError(
+                f"{reference.name}: ROI '{name}' has no faces; set it from selected faces or a vertex group, or "
+                "remove it from the list"
+            )
+        tris = np.flatnonzero(flags[tri_poly]).astype(np.int64)
+        vertices = np.zeros(n_vertices, dtype=bool)
+        vertices[triangles[tris].ravel()] = True
+        out.append(ExtraRoi(name, tris, vertices))
+    return out
 
 
 def _cleaning_notes(name: str, vertices: np.ndarray, triangles: np.ndarray, settings, part: bool) -> list[str]:

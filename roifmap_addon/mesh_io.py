@@ -22,7 +22,18 @@ import bmesh
 import bpy
 import numpy as np
 
-ROI_ATTRIBUTE = "roifmap_roi_faces"  # int FACE attribute on the reference: 1 inside the ROI
+ROI_ATTRIBUTE = "roifmap_roi_faces"  # int FACE attribute on the reference: 1 inside the (first) ROI
+
+
+def roi_attribute(first: bool, name: str) -> str:
+    """Where a named ROI of the reference is stored: the first ROI in ROI_ATTRIBUTE (as files from before named
+    ROIs have it), the others in '<ROI_ATTRIBUTE>.<name>'."""
+    return ROI_ATTRIBUTE if first else f"{ROI_ATTRIBUTE}.{name}"
+
+
+def is_roi_attribute(name: str) -> bool:
+    """Whether `name` is where roifmap stores a ROI (an input: never written or removed as an output)."""
+    return name == ROI_ATTRIBUTE or name.startswith(ROI_ATTRIBUTE + ".")
 OWNED_KEY = "roifmap_owned"
 KEPT_KEY = "roifmap_kept"  # JSON {"vgroup:<name>" | "attr:<name>": hidden attribute holding the user's original}
 KEPT_PREFIX = ".roifmap_kept_"  # a leading dot hides an attribute from Blender's lists
@@ -115,16 +126,16 @@ def selected_faces(obj) -> np.ndarray:
     return sel
 
 
-def read_roi(obj) -> np.ndarray | None:
-    """(P,) bool: the stored ROI face flags of `obj`, or None if it has none."""
+def read_roi(obj, attribute: str = ROI_ATTRIBUTE) -> np.ndarray | None:
+    """(P,) bool: the stored ROI face flags of `obj` (in `attribute`: see roi_attribute), or None if it has none."""
     me = obj.data
     if obj.mode == "EDIT":
         bm = bmesh.from_edit_mesh(me)
-        layer = bm.faces.layers.int.get(ROI_ATTRIBUTE)
+        layer = bm.faces.layers.int.get(attribute)
         if layer is None:
             return None
         return np.fromiter((f[layer] for f in bm.faces), dtype=np.int64, count=len(bm.faces)) > 0
-    attr = me.attributes.get(ROI_ATTRIBUTE)
+    attr = me.attributes.get(attribute)
     if attr is None or attr.domain != "FACE" or attr.data_type != "INT":
         return None
     values = np.empty(len(me.polygons), dtype=np.int32)
@@ -132,39 +143,39 @@ def read_roi(obj) -> np.ndarray | None:
     return values > 0
 
 
-def write_roi(obj, faces: np.ndarray) -> None:
-    """Store the (P,) bool face flags `faces` as the ROI of `obj` (an int FACE attribute, kept by edits, undo
-    and saving)."""
+def write_roi(obj, faces: np.ndarray, attribute: str = ROI_ATTRIBUTE) -> None:
+    """Store the (P,) bool face flags `faces` as the ROI of `obj` (an int FACE attribute, `attribute`, kept by
+    edits, undo and saving)."""
     me = obj.data
     if obj.mode == "EDIT":
         bm = bmesh.from_edit_mesh(me)
-        layer = bm.faces.layers.int.get(ROI_ATTRIBUTE) or bm.faces.layers.int.new(ROI_ATTRIBUTE)
+        layer = bm.faces.layers.int.get(attribute) or bm.faces.layers.int.new(attribute)
         for face, inside in zip(bm.faces, faces.tolist(), strict=True):
             face[layer] = int(inside)
         bmesh.update_edit_mesh(me, loop_triangles=False, destructive=False)
         return
-    attr = me.attributes.get(ROI_ATTRIBUTE)
+    attr = me.attributes.get(attribute)
     if attr is not None and (attr.domain != "FACE" or attr.data_type != "INT"):
         me.attributes.remove(attr)
         attr = None
     if attr is None:
-        attr = me.attributes.new(ROI_ATTRIBUTE, "INT", "FACE")
+        attr = me.attributes.new(attribute, "INT", "FACE")
     attr.data.foreach_set("value", faces.astype(np.int32))
     me.update()
 
 
-def remove_roi(obj) -> bool:
-    """Remove the stored ROI of `obj`; True if there was one."""
+def remove_roi(obj, attribute: str = ROI_ATTRIBUTE) -> bool:
+    """Remove the stored ROI of `obj` (in `attribute`); True if there was one."""
     me = obj.data
     if obj.mode == "EDIT":
         bm = bmesh.from_edit_mesh(me)
-        layer = bm.faces.layers.int.get(ROI_ATTRIBUTE)
+        layer = bm.faces.layers.int.get(attribute)
         if layer is None:
             return False
         bm.faces.layers.int.remove(layer)
         bmesh.update_edit_mesh(me, loop_triangles=False, destructive=False)
         return True
-    attr = me.attributes.get(ROI_ATTRIBUTE)
+    attr = me.attributes.get(attribute)
     if attr is None:
         return False
     me.attributes.remove(attr)
@@ -249,8 +260,8 @@ def clash(obj, kind: str, name: str, *, overwrite: bool) -> str | None:
     group = obj.vertex_groups.get(name)
     if name.startswith(".") or (attr is not None and (attr.is_required or attr.is_internal)):
         return f"'{name}' is one of Blender's own attribute names"
-    if name == ROI_ATTRIBUTE:
-        return f"'{name}' is where roifmap stores the ROI"
+    if is_roi_attribute(name):
+        return f"'{name}' is where roifmap stores a ROI"
     if kind == "vgroup":
         if attr is not None:
             return f"an attribute named '{name}' exists (a vertex group cannot share its name)"

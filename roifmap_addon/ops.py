@@ -47,14 +47,18 @@ def _refused(op, message: str, level: str = "ERROR") -> set[str]:
 
 
 def _report_run(op, report: api.RunReport) -> set[str]:
-    """Send a RunReport to the info bar and the panel: one line per failed target, warnings, and the summary."""
+    """Send a RunReport to the info bar and the panel: one line per failed, then per suspect target, warnings, and
+    the summary; the target list shows each target's status."""
     warnings = [f"{name}: {reason}" for name, reason in report.failed.items()]
+    warnings += [f"{name} (suspect): {reason}" for name, reason in report.suspect.items()]
     warnings += report.warnings + [w for t in report.targets for w in t.warnings]
     for warning in warnings:
         op.report({"WARNING"}, warning)
-    op.report({"INFO"} if report.written else {"ERROR"}, report.summary())
-    _remember(report.summary(), bool(report.written), warnings)
-    return {"FINISHED"} if report.written else {"CANCELLED"}
+    wrote = bool(report.written or report.suspect)
+    op.report({"INFO"} if wrote else {"ERROR"}, report.summary())
+    _remember(report.summary(), wrote, warnings)
+    bpy.context.window_manager.roifmap_state.last_statuses = json.dumps({t.name: t.status for t in report.targets})
+    return {"FINISHED"} if wrote else {"CANCELLED"}
 
 
 def _reference(op, context):
@@ -95,9 +99,13 @@ class ROIFMAP_OT_set_roi_from_selection(bpy.types.Operator):
         # the mesh being edited is the one whose faces the user selected: it becomes the Reference, and says so
         props = _props(context)
         edited = context.edit_object if context.mode == "EDIT_MESH" else None
+
+        def store(obj):
+            return api.set_roi_from_selection(obj, api.active_roi(obj))
+
         if edited is None or props.reference == edited:
-            return _store_roi(self, context, api.set_roi_from_selection)
-        result = _store_roi(self, context, api.set_roi_from_selection, edited)
+            return _store_roi(self, context, store)
+        result = _store_roi(self, context, store, edited)
         if result == {"FINISHED"}:
             previous = props.reference
             props.reference = edited
@@ -121,7 +129,9 @@ class ROIFMAP_OT_set_roi_from_vertex_group(bpy.types.Operator):
     def execute(self, context):
         props = _props(context)
         group, threshold = props.roi_vertex_group, props.roi_vertex_group_threshold
-        return _store_roi(self, context, lambda obj: api.set_roi_from_vertex_group(obj, group, threshold))
+        return _store_roi(
+            self, context, lambda obj: api.set_roi_from_vertex_group(obj, group, threshold, api.active_roi(obj))
+        )
 
 
 class ROIFMAP_OT_select_roi(bpy.types.Operator):
@@ -136,7 +146,7 @@ class ROIFMAP_OT_select_roi(bpy.types.Operator):
         if obj is None:
             return {"CANCELLED"}
         try:
-            count = api.select_roi(obj)
+            count = api.select_roi(obj, api.active_roi(obj))
         except api.RoifmapError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -148,7 +158,7 @@ class ROIFMAP_OT_select_roi(bpy.types.Operator):
 
 
 class ROIFMAP_OT_clear_roi(bpy.types.Operator):
-    """Remove the stored ROI of the reference"""
+    """Remove the stored faces of the highlighted ROI of the reference (it stays in the list: − removes it)"""
 
     bl_idname = "roifmap.clear_roi"
     bl_label = "Clear ROI"
@@ -158,8 +168,99 @@ class ROIFMAP_OT_clear_roi(bpy.types.Operator):
         obj = _reference(self, context)
         if obj is None:
             return {"CANCELLED"}
-        self.report({"INFO"}, f"{obj.name}: ROI removed" if api.clear_roi(obj) else f"{obj.name} had no ROI")
+        roi = api.active_roi(obj)
+        done = api.clear_roi(obj, roi)
+        if roi is None:
+            self.report({"INFO"}, f"{obj.name}: ROI removed" if done else f"{obj.name} had no ROI")
+        else:
+            self.report({"INFO"}, f"{obj.name}: faces of ROI '{roi}' removed" if done else f"'{roi}' had no faces")
         return {"FINISHED"}
+
+
+def _roi_call(op, context, call) -> set[str]:
+    """Run ``call(reference) -> message`` on the reference's ROI list and report it (the list operators' body)."""
+    obj = _reference(op, context)
+    if obj is None:
+        return {"CANCELLED"}
+    try:
+        message = call(obj)
+    except api.RoifmapError as exc:
+        op.report({"ERROR"}, str(exc))
+        return {"CANCELLED"}
+    op.report({"INFO"}, message)
+    return {"FINISHED"}
+
+
+class ROIFMAP_OT_roi_add(bpy.types.Operator):
+    """Add a named ROI to the reference's list (then set its faces from the selection or a vertex group); every ROI
+    is transferred in the same run, the ones after the first as roifmap_roi.<name> and roifmap_roi_weight.<name>"""
+
+    bl_idname = "roifmap.roi_add"
+    bl_label = "Add ROI"
+    bl_options = {"REGISTER", "UNDO"}
+
+    name: StringProperty(name="Name", description="The ROI's name (empty: ROI, ROI_2, ...)", maxlen=0)
+
+    def execute(self, context):
+        outputs = _props(context).outputs()
+
+        def add(obj):
+            return f"{obj.name}: added ROI '{api.add_roi(obj, self.name or None, outputs)}'"
+
+        return _roi_call(self, context, add)
+
+
+class ROIFMAP_OT_roi_remove(bpy.types.Operator):
+    """Remove the highlighted ROI from the reference's list, with its stored faces (outputs of earlier runs stay
+    until Clear Results); when it is the first, the next one takes the usual output names"""
+
+    bl_idname = "roifmap.roi_remove"
+    bl_label = "Remove ROI"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        ref = _props(context).reference
+        return ref is not None and ref.type == "MESH" and bool(api.roi_names(ref))
+
+    def execute(self, context):
+        def remove(obj):
+            roi = api.active_roi(obj) or api.roi_names(obj)[0]
+            api.remove_roi(obj, roi)
+            return f"{obj.name}: removed ROI '{roi}'"
+
+        return _roi_call(self, context, remove)
+
+
+class ROIFMAP_OT_roi_rename(bpy.types.Operator):
+    """Rename the highlighted ROI of the reference (its outputs are named after it: at most 63 bytes each)"""
+
+    bl_idname = "roifmap.roi_rename"
+    bl_label = "Rename ROI"
+    bl_options = {"REGISTER", "UNDO"}
+
+    # no maxlen: a name too long for Blender's 63 bytes is refused with a message, not cut short
+    new_name: StringProperty(name="New name", maxlen=0)
+
+    @classmethod
+    def poll(cls, context):
+        ref = _props(context).reference
+        return ref is not None and ref.type == "MESH" and bool(api.roi_names(ref))
+
+    def invoke(self, context, event):
+        ref = _props(context).reference
+        self.new_name = api.active_roi(ref) or api.roi_names(ref)[0]
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context):
+        outputs = _props(context).outputs()
+
+        def rename(obj):
+            roi = api.active_roi(obj) or api.roi_names(obj)[0]
+            api.rename_roi(obj, roi, self.new_name, outputs)
+            return f"{obj.name}: ROI '{roi}' renamed '{self.new_name}'"
+
+        return _roi_call(self, context, rename)
 
 
 class ROIFMAP_OT_target_add_selected(bpy.types.Operator):
@@ -530,6 +631,9 @@ CLASSES = (
     ROIFMAP_OT_set_roi_from_vertex_group,
     ROIFMAP_OT_select_roi,
     ROIFMAP_OT_clear_roi,
+    ROIFMAP_OT_roi_add,
+    ROIFMAP_OT_roi_remove,
+    ROIFMAP_OT_roi_rename,
     ROIFMAP_OT_target_add_selected,
     ROIFMAP_OT_target_remove,
     ROIFMAP_OT_target_clear,

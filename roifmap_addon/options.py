@@ -11,6 +11,7 @@ from . import results
 from .report import RoifmapError
 
 OUTPUT_STAGES = ("auto", "roi", "groupwise", "pairwise")
+MAX_NAME_BYTES = 63  # Blender's names (attributes, vertex groups) hold at most 63 bytes of UTF-8
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,8 @@ class OutputOptions:
     overwrite   : also write over same-named data that roifmap did not create; the user's original is put aside
                   first (hidden) and clear_results puts it back
     write_reference : write the same outputs on the reference (identity map), so all shapes compare side by side
+    extra_rois  : the names of the reference's ROIs after the first (prepare fills it from the reference's list):
+                  each writes '<roi_group>.<name>' and '<roi_weight>.<name>' (roi_outputs), from its own refinement
     stage       : whose vertex maps the outputs follow: "auto" (default: "roi" for full shapes, "pairwise" for
                   partial scans), "roi" (the paper's method), "groupwise" or "pairwise". On partial scans the
                   groupwise stages keep the near-exact extrinsic pairwise maps but do not yet improve on them
@@ -49,6 +52,7 @@ class OutputOptions:
     overwrite: bool = False
     write_reference: bool = True
     stage: str = "auto"
+    extra_rois: tuple[str, ...] = ()
 
     def resolved_stage(self, partial: bool) -> str:
         """The stage the outputs follow for a run on full shapes or on partial scans."""
@@ -56,11 +60,17 @@ class OutputOptions:
             return "pairwise" if partial else "roi"
         return self.stage
 
+    def roi_outputs(self, name: str) -> tuple[str, str]:
+        """(vertex group, weight attribute) that a ROI after the first, named `name`, writes."""
+        return f"{self.roi_group}.{name}", f"{self.roi_weight}.{name}"
+
     def entries(self) -> list[tuple[str, str]]:
-        """(kind, name) of every output: kind 'vgroup' or 'attr'."""
+        """(kind, name) of every output: kind 'vgroup' or 'attr' (with those of every ROI after the first)."""
         attrs = (self.roi_weight, self.color, self.roi_color, self.match, self.confidence, self.point_face,
                  self.point_bary)
-        return [("vgroup", self.roi_group)] + [("attr", name) for name in attrs]
+        extra = [(kind, name) for roi in self.extra_rois
+                 for kind, name in zip(("vgroup", "attr"), self.roi_outputs(roi), strict=True)]
+        return [("vgroup", self.roi_group)] + [("attr", name) for name in attrs] + extra
 
     def check(self) -> None:
         names = [name for _, name in self.entries()]
@@ -68,6 +78,11 @@ class OutputOptions:
             raise RoifmapError("every output needs a name")
         if len(set(names)) != len(names):
             raise RoifmapError(f"output names must differ from each other, got {names}")
+        if long := [name for name in names if len(name.encode("utf-8")) > MAX_NAME_BYTES]:
+            raise RoifmapError(
+                f"output name '{long[0]}' takes {len(long[0].encode('utf-8'))} bytes; Blender's names hold at most "
+                f"{MAX_NAME_BYTES} (shorten the output name, or the ROI's name it ends with)"
+            )
         if self.write_mode not in results.WRITE_MODES:
             raise RoifmapError(f"write mode must be one of {results.WRITE_MODES}, got {self.write_mode!r}")
         if self.stage not in OUTPUT_STAGES:

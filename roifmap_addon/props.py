@@ -3,8 +3,9 @@
 ``Scene.roifmap`` (saved with the file, undoable): reference, targets, partial toggle, parameters (defaults read
 from core.Settings, the paper's values; plain words in the panel, the paper's symbols in the tooltips), output
 names and write mode. ``WindowManager.roifmap_state`` (not saved, not undone): progress of the running job, the
-last run's summary and warnings, and what Show Colormap replaced. The ROI itself lives on the reference mesh
-(mesh_io.ROI_ATTRIBUTE).
+last run's summary and warnings, and what Show Colormap replaced. The ROIs themselves live on the reference mesh:
+``Mesh.roifmap_rois`` lists their names (the panel's list; ``Mesh.roifmap_rois_index`` the highlighted one), their
+faces are face attributes (roi.py, mesh_io.roi_attribute), so undo and saving keep them with the mesh.
 """
 
 from __future__ import annotations
@@ -49,6 +50,11 @@ def _reference_groups(self, _context, edit_text):
     return [g.name for g in ref.vertex_groups if edit_text.lower() in g.name.lower()]
 
 
+class ROIFMAP_PG_roi(bpy.types.PropertyGroup):
+    """One named ROI of a mesh (its name is the item's name; rename it with api.rename_roi, which moves its faces
+    and checks the name)."""
+
+
 class ROIFMAP_PG_target(bpy.types.PropertyGroup):
     object: PointerProperty(name="Object", type=bpy.types.Object, poll=_is_mesh)
 
@@ -62,7 +68,8 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
     partial: BoolProperty(
         name="Partial scans",
         default=False,
-        description="The targets are partial scans of the reference's subject, in the reference's units",
+        description="The targets are partial scans of the reference's subject, in any length unit (each scan's scale "
+        "is estimated; a scan that cannot be matched is reported failed, a doubtful one suspect)",
     )
     roi_vertex_group: StringProperty(
         name="Vertex group", description="Vertex group of the reference to make the ROI from", search=_reference_groups
@@ -292,6 +299,8 @@ class ROIFMAP_PG_state(bpy.types.PropertyGroup):
     last_report: StringProperty(default="")
     last_ok: BoolProperty(default=True)
     last_warnings: CollectionProperty(type=ROIFMAP_PG_message)
+    # the last run's status per object name, as JSON {name: "written" | "suspect" | "failed"} (the target list)
+    last_statuses: StringProperty(default="")
     # Show Colormap / Show ROI: the colour attribute shown ("" when none), and the views and active colours it
     # replaced (api.view_state, as JSON), which pressing the same button again puts back
     shown_color: StringProperty(default="")
@@ -317,7 +326,9 @@ class ROIFMAP_AP_preferences(bpy.types.AddonPreferences):
         self.layout.prop(self, "use_worker")
 
 
-CLASSES = (ROIFMAP_PG_target, ROIFMAP_PG_scene, ROIFMAP_PG_message, ROIFMAP_PG_state, ROIFMAP_AP_preferences)
+CLASSES = (
+    ROIFMAP_PG_roi, ROIFMAP_PG_target, ROIFMAP_PG_scene, ROIFMAP_PG_message, ROIFMAP_PG_state, ROIFMAP_AP_preferences
+)
 
 
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
@@ -327,9 +338,13 @@ def register() -> None:
     _register_classes()
     bpy.types.Scene.roifmap = PointerProperty(type=ROIFMAP_PG_scene)
     bpy.types.WindowManager.roifmap_state = PointerProperty(type=ROIFMAP_PG_state)
+    bpy.types.Mesh.roifmap_rois = CollectionProperty(type=ROIFMAP_PG_roi)
+    bpy.types.Mesh.roifmap_rois_index = IntProperty(default=0, name="Active ROI")
 
 
 def unregister() -> None:
+    del bpy.types.Mesh.roifmap_rois_index
+    del bpy.types.Mesh.roifmap_rois
     del bpy.types.WindowManager.roifmap_state
     del bpy.types.Scene.roifmap
     _unregister_classes()

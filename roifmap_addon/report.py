@@ -20,7 +20,9 @@ def require_mesh(obj, role: str) -> None:
 
 @dataclass
 class TargetReport:
-    """What happened to one shape: status 'written' or 'failed' (with the reason)."""
+    """What happened to one shape: status 'written', 'suspect' (written, but the run doubts the match: reason says
+    why) or 'failed' (nothing written: reason says why). confidence: the core's data-free confidence of a partial
+    scan's map (core.partial.map_confidence; None for full shapes)."""
 
     name: str
     status: str
@@ -29,6 +31,7 @@ class TargetReport:
     n_vertices: int = 0
     roi_vertices: int = 0
     warnings: list[str] = field(default_factory=list)
+    confidence: float | None = None
 
 
 @dataclass
@@ -53,10 +56,17 @@ class RunReport:
     def failed(self) -> dict[str, str]:
         return {t.name: t.reason for t in self.targets if t.status == "failed"}
 
+    @property
+    def suspect(self) -> dict[str, str]:
+        """Targets written whose match the run doubts, name -> why."""
+        return {t.name: t.reason for t in self.targets if t.status == "suspect"}
+
     def summary(self) -> str:
         parts = []
         if self.written:
             parts.append("written: " + ", ".join(self.written))
+        if self.suspect:
+            parts.append("suspect: " + "; ".join(f"{n} ({r})" for n, r in self.suspect.items()))
         if self.failed:
             parts.append("failed: " + "; ".join(f"{n} ({r})" for n, r in self.failed.items()))
         return f"roifmap ({self.reference}): " + " | ".join(parts or ["nothing to do"])

@@ -57,6 +57,8 @@ def solve(job: Job, progress=None) -> dict:
             progress=progress,
             point_stage=job.outputs.resolved_stage(job.partial),
             cache_dir=folder,
+            extra_rois=[(r.name, r.triangles) for r in job.extra_rois],
+            extra_stage=job.outputs.resolved_stage(job.partial),
         )
     except core.Cancelled:
         raise
@@ -81,6 +83,7 @@ class WorkerRun:
         self._buffer = b""
         self.started = time.perf_counter()
         arrays = {"roi_triangles": job.roi_triangles}
+        arrays.update({f"roi_triangles_{k}": r.triangles for k, r in enumerate(job.extra_rois, start=1)})
         for i, (vertices, triangles) in enumerate(job.shapes):
             arrays[f"vertices_{i}"], arrays[f"triangles_{i}"] = vertices, triangles
         np.savez(os.path.join(self.dir, worker.INPUT_FILE), **arrays)
@@ -93,6 +96,8 @@ class WorkerRun:
             "names": job.names,
             "settings": worker.settings_to_dict(job.settings),
             "point_stage": job.outputs.resolved_stage(job.partial),
+            "extra_rois": [r.name for r in job.extra_rois],
+            "extra_stage": job.outputs.resolved_stage(job.partial),
         }
         with open(os.path.join(self.dir, worker.JOB_FILE), "w", encoding="utf-8") as fh:
             json.dump(spec, fh)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import textwrap
 
 import bpy
@@ -11,14 +12,54 @@ from . import api, mesh_io
 MAX_WARNINGS = 8  # the panel shows the first few warnings of the last run; the Info log has them all
 
 
+STATUS_ICONS = {"written": "CHECKMARK", "suspect": "ERROR", "failed": "CANCEL"}
+
+
+def target_status(context, obj) -> str:
+    """The last run's status of `obj` ("written", "suspect", "failed"), else that of the run record on it, else ""."""
+    raw = context.window_manager.roifmap_state.last_statuses
+    try:
+        status = json.loads(raw).get(obj.name, "") if raw else ""
+    except ValueError:
+        status = ""
+    if not status and isinstance(obj.get(mesh_io.RUN_KEY), str):
+        try:
+            status = json.loads(obj[mesh_io.RUN_KEY]).get("status", "written")
+        except ValueError:
+            status = "written"
+    return status
+
+
 class ROIFMAP_UL_targets(bpy.types.UIList):
-    def draw_item(self, _context, layout, _data, item, _icon, _active_data, _active_propname, _index):
+    def draw_item(self, context, layout, _data, item, _icon, _active_data, _active_propname, _index):
         if item.object is None:
             layout.label(text="(removed)", icon="ERROR")
             return
-        record = item.object.get(mesh_io.RUN_KEY)
+        status = target_status(context, item.object)
         layout.prop(item, "object", text="", emboss=False, icon="MESH_DATA")
-        layout.label(text="", icon="CHECKMARK" if record else "BLANK1")
+        layout.label(text=status, icon=STATUS_ICONS.get(status, "BLANK1"))
+
+
+class ROIFMAP_UL_rois(bpy.types.UIList):
+    """The named ROIs of the reference: the first writes the usual outputs, the others '<output>.<name>'."""
+
+    def draw_item(self, _context, layout, _data, item, _icon, _active_data, _active_propname, index):
+        layout.label(text=item.name, icon="FACESEL")
+        layout.label(text="usual outputs" if index == 0 else f".{item.name}")
+
+
+def _draw_rois(layout, ref) -> None:
+    """The reference's ROI list with its buttons (a ROI stored before ROIs had names is one line until the list
+    changes: drawing may not write to the mesh)."""
+    row = layout.row()
+    if len(ref.data.roifmap_rois):
+        row.template_list("ROIFMAP_UL_rois", "", ref.data, "roifmap_rois", ref.data, "roifmap_rois_index", rows=2)
+    else:
+        row.label(text=api.DEFAULT_ROI if mesh_io.read_roi(ref) is not None else "No ROI yet", icon="FACESEL")
+    col = row.column(align=True)
+    col.operator("roifmap.roi_add", text="", icon="ADD")
+    col.operator("roifmap.roi_remove", text="", icon="REMOVE")
+    col.operator("roifmap.roi_rename", text="", icon="GREASEPENCIL")
 
 
 def _wrap(context, text: str) -> list[str]:
@@ -58,11 +99,18 @@ class ROIFMAP_PT_main(_Panel, bpy.types.Panel):
         layout.prop(props, "reference")
         ref = props.reference
         box = layout.box()
-        box.label(text="Region of interest", icon="FACESEL")
+        box.label(text="Regions of interest", icon="FACESEL")
         if ref is not None:
-            flags = mesh_io.read_roi(ref)
-            count = 0 if flags is None else int(flags.sum())
-            box.label(text=f"{count} ROI faces on {ref.name}" if count else "No ROI stored yet")
+            _draw_rois(box, ref)
+            roi = api.active_roi(ref)
+            try:
+                count = len(api.roi_faces(ref, roi))
+            except api.RoifmapError:
+                count = 0
+            if roi is None:
+                box.label(text=f"{count} ROI faces on {ref.name}" if count else "No ROI stored yet")
+            else:
+                box.label(text=f"{count} faces in ROI '{roi}' on {ref.name}" if count else f"No faces in '{roi}' yet")
             if ref.mode == "EDIT":
                 box.label(text=f"{int(mesh_io.selected_faces(ref).sum())} faces selected")
         box.operator("roifmap.set_roi_from_selection", text="Set from Selected Faces")
@@ -186,6 +234,7 @@ class ROIFMAP_PT_qa(_Panel, bpy.types.Panel):
 
 
 CLASSES = (
+    ROIFMAP_UL_rois,
     ROIFMAP_UL_targets,
     ROIFMAP_PT_main,
     ROIFMAP_PT_parameters,

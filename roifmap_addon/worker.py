@@ -8,7 +8,9 @@ A job folder holds
   job.json     : sys_path (the parent's, for numpy, scipy and the extension's bundled wheels), core_dir,
                  core_package (the package name core has in Blender), cache_dir (or null), partial, names,
                  settings (see :func:`settings_to_dict`), point_stage (the stage of the point maps, or null)
-  input.npz    : vertices_<i> (N_i, 3) float64, triangles_<i> (T_i, 3) int64, roi_triangles (R,) int64
+  input.npz    : vertices_<i> (N_i, 3) float64, triangles_<i> (T_i, 3) int64, roi_triangles (R,) int64, and
+                 roi_triangles_<k> for the ROIs after the first, named in job.json's extra_rois (their maps follow
+                 its extra_stage)
 The worker writes
   messages.jsonl : one JSON object per line: {"progress": f, "message": s} while it runs, then one
                    {"status": "done" | "cancelled" | "error", ...}
@@ -18,11 +20,13 @@ and stops at the next progress call once a file named ``cancel`` appears in the 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib.util
 import json
 import os
 import sys
+import tempfile
 import traceback
 
 import numpy as np
@@ -61,15 +65,16 @@ def _json_default(value):
 
 
 def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progress=None, point_stage=None,
-          cache_dir=None) -> dict:
+          cache_dir=None, extra_rois=(), extra_stage: str = "roi") -> dict:
     """Run core.refine_collection and flatten its result into the arrays the add-on writes.
 
     shapes : list of (vertices (N_i, 3) float64, triangles (T_i, 3) int64), shapes[0] the reference
     roi_triangles : (R,) int64 triangle ids on the reference
     Returns {"map_i0_<stage>_<i>": (N_i,) ids on the reference, "map_0i_<stage>_<i>": (N_0,) ids on shape i,
     "roi_function_<i>": (N_i,) float, "roi_mask_<i>": (N_i,) bool, "covered_<i>": (N_0,) bool (partial only),
-    "diagnostics": 0-d str (JSON)} for every shape i >= 1 and stage in STAGES; roi_* also for i = 0. A shape
-    the core could not refine (in diagnostics["failed"] with the reason) has no arrays.
+    "diagnostics": 0-d str (JSON; with "confidence": {name: core.partial.map_confidence of the written map, its
+    "verdict" and "reason"} for the partial shapes)} for every shape i >= 1 and stage in STAGES; roi_* also for
+    i = 0. A shape the core could not refine (in diagnostics["failed"] with the reason) has no arrays.
     With `point_stage` (one of STAGES), also the precise point maps of that stage from every shape to the
     reference (result.point_map(i, 0, point_stage); identity corners for i = 0): "point_face_<i>" (N_i,) ids of
     the reference's triangles (shapes[0][1]), "point_bary_<i>" (N_i, 3) barycentric weights, and "point_stage".
@@ -77,14 +82,56 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
     core computes when they are asked for (a nearest-neighbour search each: minutes on 50k-vertex shapes).
     cache_dir : optional folder whose "pairwise" subfolder keeps the pairwise stage's edges by content, so that
     a run with another ROI reuses them (diagnostics["pairwise_edges"] says which were cached).
+    extra_rois : (name, (R_k,) triangle ids) of more ROIs of the reference, each refined by its own
+    core.refine_collection with the same pairwise cache (a temporary folder when `cache_dir` is None), so the
+    pairwise stage is computed once for all: "roi<k>_map_i0_<i>" (the vertex maps of `extra_stage`),
+    "roi<k>_roi_function_<i>", "roi<k>_roi_mask_<i>" for k = 1, 2, ... and "roi<k>_diagnostics" (JSON).
     """
     report = progress or (lambda fraction, message: None)
+    extra_rois = list(extra_rois)
+    share = 1.0 / (1.0 + EXTRA_SHARE * len(extra_rois))  # of the progress bar, for the first ROI
+    with _pairwise_cache(cache_dir, bool(extra_rois)) as cache:
+        out = _solve_first(core, shapes, roi_triangles, partial=partial, settings=settings, names=names,
+                           progress=lambda fraction, message: report(share * fraction, message),
+                           point_stage=point_stage, cache=cache)
+        for k, (name, triangles) in enumerate(extra_rois, start=1):
+            start = share * (1.0 + EXTRA_SHARE * (k - 1))
+
+            def step(fraction, message, start=start, name=name):
+                report(start + share * EXTRA_SHARE * fraction, f"ROI '{name}': {message}")
+
+            out.update(_solve_extra(core, shapes, triangles, k, partial=partial, settings=settings, names=names,
+                                    progress=step, stage=extra_stage, cache=cache))
+    report(1.0, "done")
+    return out
+
+
+EXTRA_SHARE = 0.5  # the progress bar's share of a ROI after the first, against the first's (no pairwise stage)
+
+
+@contextlib.contextmanager
+def _pairwise_cache(cache_dir, shared: bool):
+    """The folder that keeps the pairwise edges: cache_dir's "pairwise", else a temporary one when several ROIs
+    share them in this run, else None."""
+    if cache_dir:
+        yield os.path.join(cache_dir, "pairwise")
+    elif shared:
+        with tempfile.TemporaryDirectory(prefix="roifmap_pairwise_") as folder:
+            yield folder
+    else:
+        yield None
+
+
+def _solve_first(core, shapes, roi_triangles, *, partial, settings, names, progress, point_stage, cache) -> dict:
+    """The arrays of :func:`solve` for the first ROI (every stage's vertex maps, the point maps)."""
+    report = progress
     result = core.refine_collection(
         shapes, roi_triangles, partial=partial, settings=settings, names=names,
         progress=lambda fraction, message: report(MAPS_FROM * fraction, message),
-        cache=os.path.join(cache_dir, "pairwise") if cache_dir else None,
+        cache=cache,
     )
     out = {"roi_function_0": np.asarray(result.roi_function(0)), "roi_mask_0": np.asarray(result.roi_mask(0))}
+    confidence = {}  # partial shapes: name -> core.partial.map_confidence of the written map, with its verdict
     for i in range(1, len(shapes)):
         if i in result.failed:  # not refined (the diagnostics say why): no arrays, the others are written
             continue
@@ -100,12 +147,51 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
         covered = result.covered(i)
         if covered is not None:
             out[f"covered_{i}"] = np.asarray(covered, dtype=bool)
+        if _is_partial(partial, i):
+            confidence[result.names[i]] = _confidence(core, shapes, i, out[f"map_i0_{point_stage or 'pairwise'}_{i}"],
+                                                      settings, result.names)
     if point_stage is not None:
         faces, bary = result.point_map(0, 0, point_stage)
         out["point_face_0"], out["point_bary_0"] = np.asarray(faces, np.int64), np.asarray(bary, np.float64)
         out["point_stage"] = np.array(str(point_stage))
-    out["diagnostics"] = np.array(json.dumps(result.diagnostics, default=_json_default))
-    report(1.0, "done")
+    out["diagnostics"] = np.array(json.dumps({**result.diagnostics, "confidence": confidence}, default=_json_default))
+    return out
+
+
+def _is_partial(partial, i: int) -> bool:
+    """Whether shape i is a partial scan (`partial`: one bool or one per shape)."""
+    return bool(partial[i]) if isinstance(partial, (list, tuple)) else bool(partial)
+
+
+def _confidence(core, shapes, i: int, p2p_i0, settings, names) -> dict:
+    """The core's data-free confidence of the written map of partial shape i to the reference
+    (core.partial.user_map_confidence) with its verdict ("ok", "suspect", "failed") and the reason."""
+    try:
+        info = core.partial.user_map_confidence(shapes[i], shapes[0], p2p_i0, settings=settings,
+                                                names=(names[i], names[0]))
+    except (ValueError, RuntimeError) as exc:  # the maps are written as they are; the report says it is unchecked
+        return {"confidence": None, "verdict": "suspect", "reason": f"{names[i]}: its match could not be checked "
+                f"({exc})"}
+    verdict, reason = core.partial.confidence_verdict(info, settings, names[i])
+    return {**info, "verdict": verdict, "reason": reason}
+
+
+def _solve_extra(core, shapes, roi_triangles, k: int, *, partial, settings, names, progress, stage, cache) -> dict:
+    """The arrays of ROI k (k >= 1) of :func:`solve`: its vertex maps of `stage` to the reference and its ROI
+    transfer, from its own refine_collection run (whose pairwise edges come from `cache`)."""
+    result = core.refine_collection(
+        shapes, np.asarray(roi_triangles, dtype=np.int64), partial=partial, settings=settings, names=names,
+        progress=lambda fraction, message: progress(MAPS_FROM * fraction, message), cache=cache,
+    )
+    out = {}
+    for i in range(1, len(shapes)):
+        if i in result.failed:
+            continue
+        progress(MAPS_FROM + (1 - MAPS_FROM) * (i - 1) / (len(shapes) - 1), f"vertex maps of {result.names[i]}")
+        out[f"roi{k}_map_i0_{i}"] = np.asarray(result.vertex_map(i, 0, stage), dtype=np.int64)
+        out[f"roi{k}_roi_function_{i}"] = np.asarray(result.roi_function(i), dtype=np.float64)
+        out[f"roi{k}_roi_mask_{i}"] = np.asarray(result.roi_mask(i), dtype=bool)
+    out[f"roi{k}_diagnostics"] = np.array(json.dumps(result.diagnostics, default=_json_default))
     return out
 
 
@@ -148,6 +234,7 @@ def main(job_dir: str) -> int:
             with np.load(os.path.join(job_dir, INPUT_FILE), allow_pickle=False) as data:
                 shapes = [(data[f"vertices_{i}"], data[f"triangles_{i}"]) for i in range(len(job["names"]))]
                 roi = data["roi_triangles"]
+                extra = [(name, data[f"roi_triangles_{k}"]) for k, name in enumerate(job.get("extra_rois", []), 1)]
             arrays = solve(
                 core,
                 shapes,
@@ -158,6 +245,8 @@ def main(job_dir: str) -> int:
                 progress=progress,
                 point_stage=job.get("point_stage"),
                 cache_dir=job.get("cache_dir"),
+                extra_rois=extra,
+                extra_stage=job.get("extra_stage", "roi"),
             )
             tmp = os.path.join(job_dir, "result.tmp.npz")
             np.savez(tmp, **arrays)

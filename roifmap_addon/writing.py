@@ -126,11 +126,16 @@ def _write_shape(obj, values: dict, job: Job) -> list[str]:
     return [name for _, name in o.entries()]
 
 
-def _run_record(job: Job, i: int, diagnostics: dict, arrays: dict) -> str:
+def _run_record(job: Job, i: int, diagnostics: dict, arrays: dict, check: dict | None = None) -> str:
     shapes = diagnostics.get("shapes") or []
+    check = check or {}
     return json.dumps(
         {
             "role": "reference" if i == 0 else "target",
+            # "written" or "suspect" (check: the core's confidence of a partial scan's map, its verdict and reason)
+            "status": "suspect" if check.get("verdict") == "suspect" else "written",
+            "confidence": check.get("confidence"),
+            "status_reason": _own_reason(job.names[i], check.get("reason", "")),
             "reference": job.names[0],
             "shapes": job.names,
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -147,9 +152,71 @@ def _run_record(job: Job, i: int, diagnostics: dict, arrays: dict) -> str:
             "pairwise_edges": [{"with": job.names[b if a == i else a], "status": e["status"]}
                                for e in diagnostics.get("pairwise_edges", []) for a, b in [e["shapes"]] if i in (a, b)],
             "shape_diagnostics": shapes[i] if i < len(shapes) else {},
+            "rois": _roi_records(job, i, arrays),
         },
         default=str,
     )
+
+
+def _write_extra_rois(obj, job: Job, arrays: dict, i: int) -> list[str]:
+    """Write the outputs of the reference's ROIs after the first on shape i (0: the reference, identity map), as a
+    single-ROI run with that ROI writes its own: the vertex group '<roi group>.<name>' (the ROI's reference
+    vertices pulled back through that ROI's maps) and the attribute '<roi weight>.<name>' (its functional
+    transfer, clipped to [0, 1]), combined by the write mode. Returns warnings (a ROI the core could not refine
+    on this shape is not written there)."""
+    warnings, mode = [], job.outputs.write_mode
+    for k, extra in enumerate(job.extra_rois, start=1):
+        if i == 0:
+            group = weight = extra.vertices.astype(np.float64)
+        elif f"roi{k}_map_i0_{i}" in arrays:
+            group = extra.vertices[arrays[f"roi{k}_map_i0_{i}"]].astype(np.float64)
+            weight = np.clip(arrays[f"roi{k}_roi_function_{i}"], 0.0, 1.0)
+        else:
+            warnings.append(f"{job.names[i]}: ROI '{extra.name}' could not be refined there; its outputs were not "
+                            "written")
+            continue
+        group_name, weight_name = job.outputs.roi_outputs(extra.name)
+        mesh_io.write_vertex_group(obj, group_name, group, mode)
+        old = mesh_io.read_point_attribute(obj, weight_name) if mode != "REPLACE" else None
+        combined = results.combine(None if old is None else old[1][:, 0], weight, mode)
+        mesh_io.write_point_attribute(obj, weight_name, "FLOAT", combined)
+        if i > 0 and not group.any():
+            warnings.append(f"{job.names[i]}: no vertex maps into ROI '{extra.name}' (cut away on this scan?)")
+    return warnings
+
+
+def _roi_records(job: Job, i: int, arrays: dict) -> list[dict]:
+    """Per ROI of the run, for the run record of shape i: its name, outputs and reference triangles, and for the
+    ROIs after the first the pairwise edges of shape i in that ROI's refinement ("cached": shared with the first)."""
+    o = job.outputs
+    records = [{"name": job.roi_name, "group": o.roi_group, "weight": o.roi_weight,
+                "triangles": int(len(job.roi_triangles))}]
+    for k, extra in enumerate(job.extra_rois, start=1):
+        raw = arrays.get(f"roi{k}_diagnostics")
+        edges = json.loads(str(raw)).get("pairwise_edges", []) if raw is not None else []
+        group, weight = o.roi_outputs(extra.name)
+        records.append({
+            "name": extra.name, "group": group, "weight": weight, "triangles": int(len(extra.triangles)),
+            "pairwise_edges": [{"with": job.names[b if a == i else a], "status": e["status"]}
+                               for e in edges for a, b in [e["shapes"]] if i in (a, b)],
+        })
+    return records
+
+
+def _match_failure(name: str, reference: str, diagnostics: dict) -> str:
+    """Why the core could not match shape `name` to the reference, from its warning "matching <name> <-> <reference>
+    failed: <why>" (a partial scan that cannot be matched: core.partial.PartialMatchError), or ""."""
+    for pair in (f"{name} <-> {reference}", f"{reference} <-> {name}"):
+        prefix = f"matching {pair} failed: "
+        for warning in diagnostics.get("warnings", []):
+            if str(warning).startswith(prefix):
+                return _own_reason(name, str(warning).removeprefix(prefix))
+    return ""
+
+
+def _own_reason(name: str, reason: str) -> str:
+    """A core message about shape `name` as a reason in that shape's report line (without the leading name)."""
+    return reason.removeprefix(f"{name}: ")
 
 
 def _cleaning_line(name: str, notes: list[str]) -> str:
@@ -171,6 +238,8 @@ def apply(job: Job, arrays: dict, *, seconds: float = 0.0) -> RunReport:
     diagnostics = json.loads(str(arrays["diagnostics"])) if "diagnostics" in arrays else {}
     reported = {note for notes in job.cleaned.values() for note in notes}  # once, in the line of their object
     core_failed = diagnostics.get("failed", {})
+    checks = diagnostics.get("confidence", {})  # partial scans: the core's confidence of each map, with a verdict
+    reported |= {c.get("reason") for c in checks.values()}  # in the target's own line
     report = RunReport(
         reference=job.names[0],
         targets=[TargetReport(name, "failed", reason) for name, reason in job.failed.items()],
@@ -191,12 +260,21 @@ def apply(job: Job, arrays: dict, *, seconds: float = 0.0) -> RunReport:
             elif reasons := clashes(obj, job.outputs):
                 entry.reason = "; ".join(reasons)
             elif i > 0 and f"map_i0_roi_{i}" not in arrays:
-                entry.reason = core_failed.get(name, "the core could not refine it (see the warnings)")
+                entry.reason = _match_failure(name, job.names[0], diagnostics) or core_failed.get(
+                    name, "the core could not refine it (see the warnings)")
+            elif i > 0 and checks.get(name, {}).get("verdict") == "failed":
+                entry.reason = _own_reason(name, checks[name]["reason"])
+                entry.confidence = checks[name].get("confidence")
             else:
                 values = _shape_outputs(job, arrays, i)
                 entry.outputs = _write_shape(obj, values, job)
-                obj[mesh_io.RUN_KEY] = _run_record(job, i, diagnostics, arrays)
+                entry.warnings += _write_extra_rois(obj, job, arrays, i)
+                check = checks.get(name, {}) if i > 0 else {}
+                obj[mesh_io.RUN_KEY] = _run_record(job, i, diagnostics, arrays, check)
                 entry.status = "written"
+                entry.confidence = check.get("confidence")
+                if check.get("verdict") == "suspect":
+                    entry.status, entry.reason = "suspect", _own_reason(name, check["reason"])
                 if name in job.cleaned:
                     entry.warnings.append(_cleaning_line(name, job.cleaned[name]))
                 entry.roi_vertices = int((values["roi_group"] > 0).sum())

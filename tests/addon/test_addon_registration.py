@@ -9,6 +9,9 @@ OPERATORS = (
     "set_roi_from_vertex_group",
     "select_roi",
     "clear_roi",
+    "roi_add",
+    "roi_remove",
+    "roi_rename",
     "target_add_selected",
     "target_remove",
     "target_clear",
@@ -32,6 +35,7 @@ def test_operators_panels_and_properties_are_registered(bpy):
         "ROIFMAP_PT_outputs",
         "ROIFMAP_PT_qa",
         "ROIFMAP_UL_targets",
+        "ROIFMAP_UL_rois",
     ):
         assert hasattr(bpy.types, cls), cls
     assert bpy.types.ROIFMAP_PT_main.bl_space_type == "VIEW_3D"
