@@ -158,8 +158,10 @@ class CollectionResult:
         """
         runner = runner or InProcess()
         requests = list(requests)
-        for i, j, stage in requests:
-            self._check_shape(i), self._check_shape(j), self._check_stage(stage)
+        for i, j, stage in requests:  # every request checked before any task runs
+            self._check_shape(i)
+            self._check_shape(j)
+            self._check_stage(stage)
         shared: dict = {}
 
         def embedding(stage: str, p: int):

@@ -191,6 +191,16 @@ def _roi_call(op, context, call) -> set[str]:
     return {"FINISHED"}
 
 
+def _has_rois(context) -> bool:
+    ref = _props(context).reference
+    return ref is not None and ref.type == "MESH" and bool(api.roi_names(ref))
+
+
+def _current_roi(obj) -> str:
+    """The highlighted ROI of the reference, or its first."""
+    return api.active_roi(obj) or api.roi_names(obj)[0]
+
+
 class ROIFMAP_OT_roi_add(bpy.types.Operator):
     """Add a named ROI to the reference's list (then set its faces from the selection or a vertex group); every ROI
     is transferred in the same run, the ones after the first as roifmap_roi.<name> and roifmap_roi_weight.<name>"""
@@ -220,12 +230,11 @@ class ROIFMAP_OT_roi_remove(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        ref = _props(context).reference
-        return ref is not None and ref.type == "MESH" and bool(api.roi_names(ref))
+        return _has_rois(context)
 
     def execute(self, context):
         def remove(obj):
-            roi = api.active_roi(obj) or api.roi_names(obj)[0]
+            roi = _current_roi(obj)
             api.remove_roi(obj, roi)
             return f"{obj.name}: removed ROI '{roi}'"
 
@@ -244,19 +253,18 @@ class ROIFMAP_OT_roi_rename(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        ref = _props(context).reference
-        return ref is not None and ref.type == "MESH" and bool(api.roi_names(ref))
+        return _has_rois(context)
 
     def invoke(self, context, event):
         ref = _props(context).reference
-        self.new_name = api.active_roi(ref) or api.roi_names(ref)[0]
+        self.new_name = _current_roi(ref)
         return context.window_manager.invoke_props_dialog(self)
 
     def execute(self, context):
         outputs = _props(context).outputs()
 
         def rename(obj):
-            roi = api.active_roi(obj) or api.roi_names(obj)[0]
+            roi = _current_roi(obj)
             api.rename_roi(obj, roi, self.new_name, outputs)
             return f"{obj.name}: ROI '{roi}' renamed '{self.new_name}'"
 
