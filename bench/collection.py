@@ -53,7 +53,11 @@ from bench.datasets import (  # noqa: E402
     read_off,
     read_ply,
 )
+from bench.dense_zoomout import print_refinement_targets, pyfm_dense_zoomout, refinement_targets  # noqa: E402
 from core import Settings, refine_collection  # noqa: E402
+from core.mesh import p2p_to_user  # noqa: E402
+from core.pairmaps import prepare_shape  # noqa: E402
+from core.pairwise import match_prepared, prepare_full_shape  # noqa: E402
 from core.evaluate import cycle_error, normalization_scale, pointwise_geodesic_error  # noqa: E402
 from core.sampling import farthest_point_sampling  # noqa: E402
 from core.spectra import clear_cache  # noqa: E402
@@ -357,6 +361,42 @@ def score_truth(col, maps_by_row, roi_0, method, every, instances):
     return out
 
 
+def pairwise_vs_dense(col, result, settings, method, every):
+    """Issue 16 on a full collection with truth rows: per network edge, our pairwise stage's map against pyFM's
+    dense ZoomOut (bench/dense_zoomout.py) from the functional map our pairwise stage fitted, both directions.
+
+    The fit is repeated here on the same prepared shapes with the network's orientation (a pair i < j is fitted
+    j -> i, core.network.match_network); an instance pair's fit started from a map composed through the
+    reference there, which reaches the same optimum (the energy is quadratic), so the initial maps agree (checked:
+    "same_initial"). Errors: vertex_map(a, b) against the truth rows, geodesic on b / sqrt(area(b)).
+    Returns {"edges": [...], "targets": refinement_targets}.
+    """
+    edges, ours, dense = [], [], []
+    pairs = sorted({(min(i, j), max(i, j)) for i, j in result.edges})
+    prepared, cleans, spectra = {}, {}, {}
+    for i in sorted({x for pair in pairs for x in pair}):
+        cleans[i], spectra[i] = prepare_shape(col.shapes[i], col.names[i], settings)
+        prepared[i] = prepare_full_shape(cleans[i].vertices, cleans[i].faces, cleans[i].report, spectra[i], settings)
+    for i, j in pairs:
+        a, b = j, i
+        pm = match_prepared(prepared[a], prepared[b], settings)
+        same = float(np.mean(p2p_to_user(pm.initial_ab, cleans[a], cleans[b]) == result.vertex_map(a, b, "initial")))
+        for src, dst, fm in ((a, b, pm.fm_ab), (b, a, pm.fm_ab.T)):
+            t = time.perf_counter()
+            ref = p2p_to_user(pyfm_dense_zoomout(fm, spectra[src], spectra[dst], settings.zoomout_k_final,
+                                                 settings.zoomout_step), cleans[src], cleans[dst])
+            seconds = time.perf_counter() - t
+            rows_src, rows_dst = col.truth_rows[src][::every], col.truth_rows[dst][::every]
+            V, F = col.shapes[dst]
+            errors = [float(pointwise_geodesic_error(V, F, p2p[rows_src], rows_dst, method=method).mean())
+                      for p2p in (result.vertex_map(src, dst, "pairwise"), ref)]
+            edges.append({"edge": [src, dst], "ours": errors[0], "pyfm_dense": errors[1], "same_initial": same,
+                          "pyfm_dense_seconds": seconds})
+            ours.append(errors[0])
+            dense.append(errors[1])
+    return {"edges": edges, "targets": refinement_targets(ours, dense)}
+
+
 def mean_scores(per_item):
     """{row: {item: {column: value}}} -> {row: {column: mean over the items where it is not None}}."""
     def mean(values):
@@ -456,6 +496,12 @@ def run_collection(col, method, every, with_pyfm_pairwise):
         to_ref = {row: {i: maps[(i, 0)] for i in instances} for row, maps in rows.items()}
         per_item = score_truth(col, to_ref, result.roi_mask(0), method, every, instances)
     scoring = time.perf_counter() - t
+    vs_dense = None
+    if col.truth_rows is not None and not col.partial:
+        t = time.perf_counter()
+        vs_dense = pairwise_vs_dense(col, result, col.settings, method, every)
+        vs_dense["seconds"] = time.perf_counter() - t
+        print_refinement_targets(f"{col.key} pairwise stage", vs_dense["targets"])
     record = {
         "shapes": col.names,
         "columns": col.columns,
@@ -485,6 +531,7 @@ def run_collection(col, method, every, with_pyfm_pairwise):
         "pyfm_weight_type": pyfm_weights,
         "pyfm_subsample": None if meshes is None else min(PYFM_SUBSAMPLE, *(len(m.vertices) for m in meshes)),
         "scoring_seconds": scoring,
+        "pairwise_vs_dense_zoomout": vs_dense,
         "lmh": result.diagnostics.get("shapes", []),
         "warnings": result.diagnostics.get("warnings", []),
     }

@@ -9,7 +9,12 @@ vertex q of A. A truth row is mirrored when the map sends it more than 0.1 sqrt(
 left-right mirror of its true image (`A.sym.vts`) than to it; a refined map with over 2 % of mirrored rows
 is called flipped (a whole or partial left-right swap, e.g. of the feet).
 
-Targets: our refined mean error <= pyFM's; our (initial map + ZoomOut) time <= 1/3 of pyFM's (fit + ZoomOut).
+The K = 60 run is what `core.match_pair(a, b)` runs with the default `Settings()` (the bench checks they are equal).
+Each of our runs is also refined by pyFM's dense ZoomOut from our fitted functional map, in our bases (issue 16).
+
+Targets: our refined mean error <= pyFM's; our (initial map + ZoomOut) time <= 1/3 of pyFM's (fit + ZoomOut);
+per pair, our refined error against pyFM's dense ZoomOut from our initial map: <= on the median pair and
+within 1.1x on 90 % of pairs (bench/dense_zoomout.py).
 Spectra are timed apart for both. Figures are printed, not asserted; the exit status is 0 either way.
 
     .venv/bin/python bench/pairwise.py [--data-dir ../shared/data] [--pairs 10] [--json out.json]
@@ -29,7 +34,10 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
 from bench.datasets import DEFAULT_DATA_DIR, faust_pairs, load_faust_shape, read_vts, skip_if_missing  # noqa: E402
+from bench.dense_zoomout import print_refinement_targets, pyfm_dense_zoomout, refinement_targets  # noqa: E402
 from core import Settings, match_pair  # noqa: E402
+from core.mesh import p2p_to_user  # noqa: E402
+from core.pairmaps import prepare_shape  # noqa: E402
 from core.evaluate import pointwise_geodesic_error  # noqa: E402
 from core.spectra import clear_cache  # noqa: E402
 
@@ -81,9 +89,8 @@ def run_pyfm(shape_a, shape_b, zoomout_step):
     return initial_ab, refined_ab, timings
 
 
-def run_ours(shape_a, shape_b, fit_k, zoomout_step, names):
-    """`core.match_pair` on one pair; returns (initial_ab (N_a,), refined_ab (N_a,), timings, warnings)."""
-    settings = Settings(
+def ours_settings(fit_k, zoomout_step):
+    return Settings(
         fit_k=fit_k,
         zoomout_k_final=K_FINAL,
         zoomout_step=zoomout_step,
@@ -92,8 +99,21 @@ def run_ours(shape_a, shape_b, fit_k, zoomout_step, names):
         descriptor_step=WKS_STEP,
         **WEIGHTS,
     )
+
+
+def run_ours(shape_a, shape_b, fit_k, zoomout_step, names):
+    """`core.match_pair` on one pair, then pyFM's dense ZoomOut from its fitted functional map (issue 16: the
+    refinement compared apart from the initial map). Returns (initial_ab (N_a,), refined_ab (N_a,),
+    dense_ab (N_a,) pyFM's refinement, timings, warnings)."""
+    settings = ours_settings(fit_k, zoomout_step)
     res = match_pair(shape_a, shape_b, settings=settings, names=names)
-    return res.initial_ab, res.refined_ab, dict(res.timings), list(res.warnings)
+    # the spectra match_pair just computed, from the content cache, with the clean meshes its fm_ab lives on
+    clean_a, spec_a = prepare_shape(shape_a, names[0], settings)
+    clean_b, spec_b = prepare_shape(shape_b, names[1], settings)
+    t = time.perf_counter()
+    dense_ab = p2p_to_user(pyfm_dense_zoomout(res.fm_ab, spec_a, spec_b, K_FINAL, zoomout_step), clean_a, clean_b)
+    timings = {**res.timings, "pyfm_dense_zoomout": time.perf_counter() - t}
+    return res.initial_ab, res.refined_ab, dense_ab, timings, list(res.warnings)
 
 
 def score(shape_b, rows_a, sym_rows_a, truth_b, p2p_ab, method):
@@ -122,18 +142,19 @@ def run_pair(faust_dir, name_a, name_b, zoomout_step, method):
     # our spectra are cached by content: start each pair cold so that its spectra time is real
     clear_cache()
     for key, fit_k in (("ours_k35", FIT_K), ("ours_k60", PAPER_FIT_K)):
-        initial, refined, timings, warnings = run_ours(shape_a, shape_b, fit_k, zoomout_step, (name_a, name_b))
-        runs[key] = {"maps": (initial, refined), "timings": timings, "warnings": warnings}
+        initial, refined, dense, timings, warnings = run_ours(shape_a, shape_b, fit_k, zoomout_step, (name_a, name_b))
+        runs[key] = {"maps": (initial, refined, dense), "timings": timings, "warnings": warnings}
     # the K = 60 run reuses the spectra of the K = 35 run
     runs["ours_k60"]["timings"]["spectra"] = runs["ours_k35"]["timings"]["spectra"]
 
     t = time.perf_counter()
     record = {"a": name_a, "b": name_b}
     for key, run in runs.items():
-        (e_init, m_init), (e_ref, m_ref) = (
+        (e_init, m_init), (e_ref, m_ref), *dense = (
             score(shape_b, rows_a, sym_rows_a, truth_b, p2p, method) for p2p in run["maps"]
         )
         record[key] = {
+            "dense_zoomout_from_ours": dense[0][0] if dense else None,
             "initial": e_init,
             "refined": e_ref,
             "initial_mirrored": m_init,
@@ -169,6 +190,9 @@ def summarize(records):
     pyfm_time = summary["pyfm_k35"]["seconds_per_pair"]["initial+zoomout"]
     targets = {}
     for key in ("ours_k35", "ours_k60"):
+        summary[key]["dense_zoomout_from_ours"] = float(np.mean([r[key]["dense_zoomout_from_ours"] for r in records]))
+        summary[key]["seconds_per_pair"]["pyfm_dense_zoomout"] = float(
+            np.mean([r[key]["timings"]["pyfm_dense_zoomout"] for r in records]))
         ratio = summary[key]["seconds_per_pair"]["initial+zoomout"] / pyfm_time
         targets[key] = {
             "refined_error": summary[key]["refined"],
@@ -177,6 +201,8 @@ def summarize(records):
             "time_ratio": ratio,
             "time_ratio_target": TIME_RATIO_TARGET,
             "time_pass": bool(ratio <= TIME_RATIO_TARGET),
+            "refinement": refinement_targets([r[key]["refined"] for r in records],
+                                             [r[key]["dense_zoomout_from_ours"] for r in records]),
         }
     return summary, targets
 
@@ -201,13 +227,22 @@ def print_report(records, summary, targets):
         + "".join(f"{summary[key]['initial']:>11.4f}{summary[key]['refined']:>10.4f} " for key, _ in METHODS)
     )
     print()
+    print("The refinement alone (issue 16): our refined map against pyFM's dense ZoomOut fed our fitted functional map")
+    print(f"{'pair':<24}" + "".join(f"{label:>22}" for _, label in METHODS[1:]))
+    print(f"{'':<24}" + "".join(f"{'ours':>11}{'pyFM dense':>11}" for _ in METHODS[1:]))
+    for rec in records:
+        print(f"{rec['a'] + '->' + rec['b'][-3:]:<24}" + "".join(
+            f"{rec[key]['refined']:>11.4f}{rec[key]['dense_zoomout_from_ours']:>11.4f}" for key, _ in METHODS[1:]))
+    print()
     print("Seconds per pair (mean). ours: both directions A->B and B->A; pyFM: the direction A->B only.")
     stages = ("spectra", "descriptors", "initial", "zoomout", "initial+zoomout")
     print(f"{'':<12}" + "".join(f"{s:>17}" for s in stages))
     for key, label in METHODS:
         sec = summary[key]["seconds_per_pair"]
         print(f"{label:<12}" + "".join(f"{sec[s]:>17.2f}" for s in stages))
-    print("(pyFM 'initial' = fit + its vertex map; the K=60 row reuses the K=35 run's spectra)")
+    print("(pyFM 'initial' = fit + its vertex map; the K=60 row reuses the K=35 run's spectra; pyFM's dense ZoomOut from "
+          "our map: " + ", ".join(f"{label} {summary[key]['seconds_per_pair']['pyfm_dense_zoomout']:.2f} s"
+                                  for key, label in METHODS[1:]) + ")")
     print()
     for key, label in METHODS:
         flipped = [
@@ -217,8 +252,9 @@ def print_report(records, summary, targets):
         ]
         print(f"flipped pairs, {label}: {', '.join(flipped) or 'none'}")
     print()
-    for key, label in (("ours_k35", "ours K=35 (same settings)"), ("ours_k60", "ours K=60 (paper)")):
+    for key, label in (("ours_k35", "ours K=35 (same settings)"), ("ours_k60", "ours K=60 (paper, = Settings())")):
         t = targets[key]
+        print_refinement_targets(label, t["refinement"])
         print(
             f"target error, {label}: refined {t['refined_error']:.4f} <= pyFM {t['pyfm_refined_error']:.4f}"
             f" : {verdict[t['error_pass']]}"
@@ -258,10 +294,13 @@ def main(argv=None):
         return 0
 
     pairs = faust_pairs(faust_dir, first=args.pairs)
+    defaults = ours_settings(PAPER_FIT_K, args.zoomout_step) == Settings()
     print(
         f"faust_5k: {len(pairs)} pairs; pyFM (pyfmaps) {pyfm_version}; "
-        f"ZoomOut step {args.zoomout_step}; geodesics: {args.geodesic}; {os.cpu_count()} CPUs"
+        f"ZoomOut step {args.zoomout_step}; geodesics: {args.geodesic}; {os.cpu_count()} CPUs; "
+        f"load average {os.getloadavg()[0]:.2f}; ours K=60 {'is' if defaults else 'is not'} the default Settings()"
     )
+    load_start = os.getloadavg()
     t_start = time.perf_counter()
     records = []
     for name_a, name_b in pairs:
@@ -275,7 +314,7 @@ def main(argv=None):
     summary, targets = summarize(records)
     print_report(records, summary, targets)
     wall = time.perf_counter() - t_start
-    print(f"\ntotal wall time {wall:.0f} s")
+    print(f"\ntotal wall time {wall:.0f} s; load average at start {load_start[0]:.2f}, at end {os.getloadavg()[0]:.2f}")
     if args.json:
         out = {
             "settings": {
@@ -294,6 +333,9 @@ def main(argv=None):
             "summary": summary,
             "targets": targets,
             "wall_seconds": wall,
+            "k60_is_default_settings": defaults,
+            "load_start": list(load_start),
+            "load_end": list(os.getloadavg()),
         }
         args.json.write_text(json.dumps(out, indent=2) + "\n")
         print(f"wrote {args.json}")

@@ -4,7 +4,7 @@ Consistent ZoomOut (Huang, Ren, Wonka, Ovsjanikov 2020; dossier §15) on vertex 
 pairwise maps, at growing spectral sizes k it alternates
   functional maps pulled back by the current vertex maps (least squares on the samples)
   -> a consistent latent basis of the network (CCLB, core.cclb) with m = ratio * k latent vectors
-  -> vertex maps from the latent embeddings Phi_i Y_i (nearest neighbours between samples).
+  -> vertex maps from the latent embeddings Phi_i Y_i (from the samples to any vertex, nearest neighbours).
 In the roi stage each shape's localized harmonics Psi_i join the embedding at every size: their network's
 functional maps are pulled back by the same vertex maps on the samples that carry them, its CCLB Z_i gives
 the block beta Psi_i Z_i (seed Eq. 7), so the ROI's harmonics steer the maps at every scale and the global
@@ -14,7 +14,7 @@ embeddings (core.cclb.latent_p2p), one pair at a time, where they are asked for.
 Partial collections (issue 11 item 2): the extrinsic pairwise maps of the parts are near-exact, and the
 coarse sizes of the schedule blur them for good (on the demo's partial collection, from k = 20: mean error
 0.0107 vs 0.0054 from k = K), so the refinement runs at the final size only; a part's images of the reference
-are the reference samples it covers; and the part vertices whose pairwise image a smooth deformation of the
+are the reference vertices it covers; and the part vertices whose pairwise image a smooth deformation of the
 part reproduces (:func:`trusted_vertices`, a data-free confidence) keep it: the part's Neumann eigenbasis
 cannot resolve the reference's functions near its cut, where the latent recovery alone loses up to 2x.
 """
@@ -99,7 +99,7 @@ def consistent_zoomout(
     samples[i] (the network's edges; any vertex of j, e.g. from the pairwise stage). sizes : ascending basis
     sizes. ratio : latent size m = max(1, int(ratio * k)) (pyFM's cclb_ratio). weights : CCLB edge weights.
     local : the roi stage's localized harmonics (None: global only); beta weights their block.
-    targets : optional {(i, j): (s_j,) bool}, the samples of j that may be images of the edge (i, j) (the part
+    targets : optional {(i, j): (N_j,) bool}, the vertices of j that may be images of the edge (i, j) (the part
     of j a partial shape i covers). progress : optional callable(k) after each size.
     """
     n = len(evecs)
@@ -115,11 +115,16 @@ def consistent_zoomout(
         # the functional map j -> i is the pull-back by the vertex map i -> j (dossier §0.1)
         fms = {(j, i): fm_from_p2p(p2p, evecs[j][:, :k], rows[i][:, :k], None) for (i, j), p2p in maps.items()}
         cclb = consistent_latent_basis(fms, [lam[:k] for lam in evals], max(1, int(ratio * k)), weights=weights)
+        # queries at the samples, images among all vertices: images restricted to samples cost pairwise
+        # ZoomOut 1-60 % on some edges (bench/README.md, ZoomOut ablation)
         emb = [rows[i][:, :k] @ cclb.Y[i] for i in range(n)]
+        emb_all = [evecs[i][:, :k] @ cclb.Y[i] for i in range(n)]
         if local is not None:
             Z, local_cclb, blocks = _local_step(local, local_rows, maps, weights)
             emb = [np.hstack([e, beta * blocks.get(i, np.zeros((len(e), local.m)))]) for i, e in enumerate(emb)]
-        maps = {(i, j): _sample_map(emb[i], emb[j], samples[j], None if targets is None else targets.get((i, j)))
+            emb_all = [np.hstack([e, beta * (local.evecs[i] @ Z[i] if i in Z else np.zeros((len(e), local.m)))])
+                       for i, e in enumerate(emb_all)]
+        maps = {(i, j): _image_map(emb[i], emb_all[j], None if targets is None else targets.get((i, j)))
                 for (i, j) in maps}
         if progress is not None:
             progress(k)
@@ -140,12 +145,12 @@ def _local_step(local: LocalBasis, local_rows: dict, maps: dict, weights):
     return Z, cclb, {i: local_rows[i] @ Z[i] for i in shapes}
 
 
-def _sample_map(emb_i: np.ndarray, emb_j: np.ndarray, samples_j: np.ndarray, allowed: np.ndarray | None) -> np.ndarray:
-    """(s_i,) vertex ids on j: the sample of j (among ``allowed`` ones) with the nearest embedding."""
+def _image_map(emb_i: np.ndarray, emb_j: np.ndarray, allowed: np.ndarray | None) -> np.ndarray:
+    """(s_i,) vertex ids on j: the vertex of j (among ``allowed`` (N_j,) ones) with the nearest embedding."""
     if allowed is None or not allowed.any():
-        return samples_j[nearest_neighbors(emb_j, emb_i)]
+        return nearest_neighbors(emb_j, emb_i)
     ids = np.flatnonzero(allowed)
-    return samples_j[ids[nearest_neighbors(emb_j[ids], emb_i)]]
+    return ids[nearest_neighbors(emb_j[ids], emb_i)]
 
 
 def consistent_stages(members, refined, local, parts, settings: Settings, last_stage: str, roi_share: float,
@@ -181,7 +186,7 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
             report(done[0] / steps, f"{stage} stage, basis size {k}")
 
     run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
-                             weights=settings.cycle_weights, targets=_targets(network, covered, samples[0]),
+                             weights=settings.cycle_weights, targets=_targets(network, covered),
                              progress=lambda k: step(k, "groupwise"))
     embeddings = {"groupwise": [e @ y for e, y in zip(evecs, run.Y, strict=True)]}
     if last_stage != "roi":
@@ -203,7 +208,7 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
     beta = (settings.latent_beta_partial if partial else settings.latent_beta) * np.sqrt(roi_share)
     roi_run = consistent_zoomout(evecs, evals, samples_roi, start, roi_sizes,
                                  ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta,
-                                 targets=_targets(network, covered, samples_roi[0]), progress=lambda k: step(k, "roi"))
+                                 targets=_targets(network, covered), progress=lambda k: step(k, "roi"))
     embeddings["roi"] = [
         np.hstack([e[:, :roi_run.k] @ y,
                    beta * (basis.evecs[i] @ roi_run.Z[i] if i in basis.evecs else np.zeros((len(e), basis.m)))])
@@ -212,11 +217,11 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
     return embeddings, run.cclb, roi_run.local_cclb
 
 
-def _targets(network, covered: dict | None, samples_0: np.ndarray) -> dict | None:
-    """{(i, 0): (s_0,) bool} the reference samples each part covers (None: a full collection)."""
+def _targets(network, covered: dict | None) -> dict | None:
+    """{(i, 0): (N_0,) bool} the reference vertices each part covers (None: a full collection)."""
     if not covered:
         return None
-    return {(i, j): covered[i][samples_0] for i, j in network if j == 0 and covered.get(i) is not None}
+    return {(i, j): covered[i] for i, j in network if j == 0 and covered.get(i) is not None}
 
 
 def trusted_vertices(part, reference, p2p: np.ndarray, tol: float) -> np.ndarray:

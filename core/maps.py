@@ -21,12 +21,27 @@ def fm_from_p2p(p2p_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, ma
     """
     if len(p2p_21) != len(evecs_2):
         raise ValueError(f"p2p_21 has {len(p2p_21)} entries but shape 2 has {len(evecs_2)} rows")
-    pulled = evecs_1[p2p_21]
     if mass_2 is None:
-        if len(evecs_2) <= evecs_2.shape[1]:
-            raise ValueError(f"least squares on {len(evecs_2)} rows cannot determine {evecs_2.shape[1]} coefficients")
-        return np.linalg.solve(evecs_2.T @ evecs_2, evecs_2.T @ pulled)
-    return evecs_2.T @ (mass_2[:, None] * pulled)
+        return fm_from_p2p_weighted(p2p_21, evecs_1, evecs_2, None)
+    return evecs_2.T @ (mass_2[:, None] * evecs_1[p2p_21])
+
+
+def fm_from_p2p_weighted(
+    p2p_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, weights_2: np.ndarray | None
+) -> np.ndarray:
+    """Functional map 1 -> 2 fitted by weighted least squares on rows of shape 2 that are a vertex sample.
+
+    p2p_21 : (s2,) int, values in [0, n1); evecs_1 : (n1, k1); evecs_2 : (s2, k2), the sampled rows;
+    weights_2 : (s2,) positive, e.g. the mass of each sample's cell (core.sampling.sample_mass), or None for
+    equal weights. Returns fm_12 (k2, k1) minimising sum_q w_q |fm_12^T evecs_2[q] - evecs_1[p2p_21[q]]|^2: on
+    all vertices with w = mass it is fm_from_p2p's projection, since evecs_2 is mass-orthonormal.
+    """
+    if len(p2p_21) != len(evecs_2):
+        raise ValueError(f"p2p_21 has {len(p2p_21)} entries but shape 2 has {len(evecs_2)} rows")
+    if len(evecs_2) <= evecs_2.shape[1]:
+        raise ValueError(f"least squares on {len(evecs_2)} rows cannot determine {evecs_2.shape[1]} coefficients")
+    weighted = evecs_2 if weights_2 is None else weights_2[:, None] * evecs_2
+    return np.linalg.solve(weighted.T @ evecs_2, weighted.T @ evecs_1[p2p_21])
 
 
 def p2p_from_fm(fm_12: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *, adjoint: bool = False) -> np.ndarray:

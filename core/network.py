@@ -21,6 +21,7 @@ from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import MeshReport, p2p_from_user
 from .pairwise import PairMaps, PreparedShape, match_pair, match_prepared, prepare_full_shape, zoomout_samples
 from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings
+from .sampling import sample_mass
 from .settings import Settings
 from .spectra import Spectrum
 from .zoomout import zoomout
@@ -332,10 +333,12 @@ def refine_given(initial, members, prepared, parts, settings, runner, report, wa
     edges = sorted(e for e in initial if not (parts[e[0]] or parts[e[1]]))
     if edges:
         samples = {i: zoomout_samples(m.vertices, settings) for i, m in members.items()}
-        tasks = [Task(_zoomout_task, (initial[(i, j)], prepared[i], prepared[j], samples[i], samples[j], settings),
+        weights = {i: None if samples[i] is None else sample_mass(m.vertices, m.spectrum.mass, samples[i])
+                   for i, m in members.items()}
+        tasks = [Task(_zoomout_task, (initial[(i, j)], prepared[i], prepared[j], samples[i], weights[i], settings),
                       f"edge-{i}-{j}", f"ZoomOut {members[i].name} -> {members[j].name}") for i, j in edges]
         for (i, j), (fm_ji, p2p_ij) in zip(edges, runner.fetch(runner.run(tasks, progress)), strict=True):
-            if samples[i] is None or samples[j] is None:
+            if samples[i] is None:
                 refined[(i, j)] = p2p_ij
             else:
                 k = settings.zoomout_k_final
@@ -366,14 +369,15 @@ def refine_given(initial, members, prepared, parts, settings, runner, report, wa
     return refined, covered
 
 
-def _zoomout_task(p2p_ij, prepared_i, prepared_j, samples_i, samples_j, settings: Settings):
-    """(fm_ji, p2p_ij): ZoomOut of the user's map i -> j (on samples where both shapes have them)."""
+def _zoomout_task(p2p_ij, prepared_i, prepared_j, samples_i, weights_i, settings: Settings):
+    """(fm_ji, p2p_ij): ZoomOut of the user's map i -> j, on shape i's samples (s,) with their cell masses
+    weights_i (s,) when it has them (then p2p_ij is the map at those samples)."""
     spec_i, spec_j = prepared_i[1], prepared_j[1]
     k0 = settings.zoomout_k_init
     fm_ji = fm_from_p2p(p2p_ij, spec_j.evecs[:, :k0], spec_i.evecs[:, :k0], spec_i.mass)
-    # zoomout runs dense unless both shapes are subsampled
     return zoomout(fm_ji, spec_j.evecs, spec_i.evecs, spec_i.mass, k_final=settings.zoomout_k_final,
-                   step=settings.zoomout_step, samples_1=samples_j, samples_2=samples_i, dense=False)
+                   step=settings.zoomout_step, samples_2=samples_i, weights_2=weights_i,
+                   dense_sizes=settings.zoomout_dense_sizes, dense=False)
 
 
 def _partial_refine_task(prepared_m, prepared_f, p2p_mf, p2p_fm, settings: Settings):

@@ -18,10 +18,10 @@ from .maps import p2p_from_fm
 from .mesh import MeshReport
 from .pairmaps import PairMaps, maps_to_user, prepare_shape
 from .partial import match_partial
-from .sampling import farthest_point_sampling
+from .sampling import farthest_point_sampling, sample_mass
 from .settings import Settings
 from .spectra import Spectrum
-from .zoomout import bijective_zoomout, zoomout
+from .zoomout import bijective_vertex_maps, bijective_zoomout, zoomout
 
 
 def shape_descriptors(spec: Spectrum, settings: Settings, landmarks: np.ndarray | None = None) -> np.ndarray:
@@ -65,7 +65,9 @@ def _check_landmarks(landmarks, n_a: int, n_b: int) -> tuple[np.ndarray | None, 
 
 @dataclass(frozen=True)
 class PreparedShape:
-    """One full shape ready to be matched: validated mesh, its MeshReport, spectrum and the fit's operators.
+    """One full shape ready to be matched: validated mesh, its MeshReport, spectrum, the fit's operators and the
+    vertex samples ZoomOut queries from it (samples (s,) with their cell masses sample_weights (s,); None when it
+    runs on every vertex).
 
     A collection prepares each shape once and matches it against several others.
     """
@@ -76,6 +78,8 @@ class PreparedShape:
     report: MeshReport
     spectrum: Spectrum
     operators: ShapeOperators
+    samples: np.ndarray | None = None
+    sample_weights: np.ndarray | None = None
 
 
 def prepare_full_shape(
@@ -86,13 +90,16 @@ def prepare_full_shape(
     settings: Settings,
     landmarks: np.ndarray | None = None,
 ) -> PreparedShape:
-    """Descriptors and reduced operators (basis size settings.fit_k) of a shape from prepare_shape."""
+    """Descriptors and reduced operators (basis size settings.fit_k) of a shape from prepare_shape, and ZoomOut's
+    samples."""
     k = settings.fit_k
     descr = shape_descriptors(spec, settings, landmarks)
     ops = shape_operators(
         vertices, faces, spec.evals[:k], spec.evecs[:, :k], spec.mass, descr, orientation=settings.w_orient > 0
     )
-    return PreparedShape(report.name, vertices, faces, report, spec, ops)
+    samples = zoomout_samples(vertices, settings)
+    weights = None if samples is None else sample_mass(vertices, spec.mass, samples)
+    return PreparedShape(report.name, vertices, faces, report, spec, ops, samples, weights)
 
 
 def match_pair(
@@ -165,9 +172,7 @@ def match_prepared(
     timings = {"initial": time.perf_counter() - t}
 
     t = time.perf_counter()
-    refined_ab, refined_ba = refine_pair(
-        initial_ab, initial_ba, fm_ab, a.vertices, b.vertices, spec_a, spec_b, settings
-    )
+    refined_ab, refined_ba = refine_pair(initial_ab, initial_ba, fm_ab, a, b, settings)
     timings["zoomout"] = time.perf_counter() - t
     diagnostics = {}
     if landmarks is not None:
@@ -197,20 +202,13 @@ def zoomout_samples(vertices: np.ndarray, settings: Settings) -> np.ndarray | No
 
 
 def refine_pair(
-    p2p_ab: np.ndarray,
-    p2p_ba: np.ndarray,
-    fm_ab: np.ndarray,
-    vertices_a: np.ndarray,
-    vertices_b: np.ndarray,
-    spec_a: Spectrum,
-    spec_b: Spectrum,
-    settings: Settings,
+    p2p_ab: np.ndarray, p2p_ba: np.ndarray, fm_ab: np.ndarray, a: PreparedShape, b: PreparedShape, settings: Settings
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refined (p2p_ab (N_a,), p2p_ba (N_b,)) by ZoomOut in each direction or by Bijective ZoomOut."""
     k_final = settings.zoomout_k_final
-    # the refinements run dense unless both shapes are subsampled
-    samples_a, samples_b = zoomout_samples(vertices_a, settings), zoomout_samples(vertices_b, settings)
+    spec_a, spec_b = a.spectrum, b.spectrum
     if settings.refine == "bijective":
+        # both shapes' samples, or dense unless both are subsampled
         return bijective_zoomout(
             p2p_ab,
             p2p_ba,
@@ -221,28 +219,18 @@ def refine_pair(
             k_init=fm_ab.shape[0],
             k_final=k_final,
             step=settings.zoomout_step,
-            samples_1=samples_a,
-            samples_2=samples_b,
+            samples_1=a.samples,
+            samples_2=b.samples,
         )
-    step = settings.zoomout_step
-    _, refined_ba = zoomout(
-        fm_ab,
-        spec_a.evecs,
-        spec_b.evecs,
-        spec_b.mass,
-        k_final=k_final,
-        step=step,
-        samples_1=samples_a,
-        samples_2=samples_b,
-    )
-    _, refined_ab = zoomout(
-        fm_ab.T,
-        spec_b.evecs,
-        spec_a.evecs,
-        spec_a.mass,
-        k_final=k_final,
-        step=step,
-        samples_1=samples_b,
-        samples_2=samples_a,
-    )
+    # each direction queries the samples of the shape it maps from
+    w_bij = settings.zoomout_bijective_final
+    args = dict(k_final=k_final, step=settings.zoomout_step, dense_sizes=settings.zoomout_dense_sizes,
+                dense=None if w_bij else True)
+    final_ab, refined_ba = zoomout(fm_ab, spec_a.evecs, spec_b.evecs, spec_b.mass, samples_2=b.samples,
+                                   weights_2=b.sample_weights, **args)
+    final_ba, refined_ab = zoomout(fm_ab.T, spec_b.evecs, spec_a.evecs, spec_a.mass, samples_2=a.samples,
+                                   weights_2=a.sample_weights, **args)
+    if w_bij:
+        # both directions' last functional maps recover each vertex map (Bijective ZoomOut's last step)
+        return bijective_vertex_maps(final_ab, final_ba, spec_a.evecs[:, :k_final], spec_b.evecs[:, :k_final], w_bij)
     return refined_ab, refined_ba

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 
 def farthest_point_sampling(points: np.ndarray, n_samples: int, *, seed: int = 0) -> np.ndarray:
@@ -29,3 +30,13 @@ def _squared_distance(cols: list, c: int) -> np.ndarray:
     for col in cols[1:]:
         out += np.square(col - col[c])
     return out
+
+
+def sample_mass(vertices: np.ndarray, mass: np.ndarray, samples: np.ndarray) -> np.ndarray:
+    """(s,) the mass of each sample's cell: the summed vertex masses (N,) of the vertices (N, 3) nearest to it.
+
+    Least squares on samples weighted by it integrates as the mass matrix does; a farthest-point sample is only
+    roughly uniform in area, and equal weights cost 1-2 % of ZoomOut's accuracy on FAUST (bench/README.md).
+    """
+    owner = cKDTree(vertices[samples]).query(vertices, workers=-1)[1]
+    return np.bincount(owner, weights=mass, minlength=len(samples))

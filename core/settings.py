@@ -31,8 +31,17 @@ class Settings:
       refine: "zoomout" (each direction on its own, dossier §8) or "bijective" (dossier §9).
       zoomout_k_final: final basis size (ZoomOut's usual 100).
       zoomout_step: growth of the basis per iteration.
-      zoomout_samples: vertices (farthest-point samples) the iterations run on; 0 = all vertices.
-        The final vertex map is always dense.
+      zoomout_samples: vertices (farthest-point samples) of the shape a map starts from that the iterations
+        query, each against every vertex of the other shape, with a least-squares fit weighted by each sample's
+        cell mass; 0 = all vertices. The final vertex map is always dense. At 1500 the refined maps match a
+        dense ZoomOut from the same start (median edge 0.998-0.999 x on FAUST and the TOSCA cats; the ablation
+        is in bench/README.md).
+      zoomout_dense_sizes: the first sizes of the iteration that run on every vertex even so: they decide which
+        fixed point ZoomOut reaches (without, 4 of the 34 cactus edges ended 10-27 % behind a dense ZoomOut).
+      zoomout_bijective_final: weight of the bijectivity term when a pair's two final functional maps recover its
+        vertex maps together (Bijective ZoomOut's recovery, dossier §9; match_pair and the pairwise stage);
+        0: each direction from its own map. At 0.5 the median edge is 0.5-1 % ahead of a dense ZoomOut on FAUST
+        and the cats, where each direction alone was up to 0.5 % behind.
       zoomout_k_init: basis size ZoomOut starts from when it refines given vertex maps
         (refine_collection's initial_maps; dossier §18: 20).
     Partial shapes (match_pair(..., partial=True): a is the part, b the full shape)
@@ -164,6 +173,8 @@ class Settings:
     zoomout_k_final: int = 100
     zoomout_step: int = 5
     zoomout_samples: int = 1500
+    zoomout_dense_sizes: int = 1
+    zoomout_bijective_final: float = 0.5
     zoomout_k_init: int = 20
     partial_init: str = "descriptor"
     partial_refine: str = "extrinsic"
@@ -249,8 +260,9 @@ class Settings:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings.{name} must be >= 1, got {getattr(self, name)}")
-        if self.partial_geodesic_anchors < 0:
-            raise ValueError(f"Settings.partial_geodesic_anchors must be >= 0, got {self.partial_geodesic_anchors}")
+        for name in ("partial_geodesic_anchors", "zoomout_dense_sizes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"Settings.{name} must be >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.partial_trust_tol) and self.partial_trust_tol >= 0):
             raise ValueError(f"Settings.partial_trust_tol must be >= 0, got {self.partial_trust_tol}")
         if not (np.isfinite(self.partial_scale) and self.partial_scale >= 0):
@@ -297,7 +309,7 @@ class Settings:
         if not 0 < self.lmh_mass_target < 1:
             raise ValueError(f"Settings.lmh_mass_target must lie in (0, 1), got {self.lmh_mass_target}")
         for name in ("w_descr", "w_lap", "w_dcomm", "w_orient", "lmh_mu", "lmh_eta", "latent_beta",
-                     "latent_beta_partial"):
+                     "latent_beta_partial", "zoomout_bijective_final"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"Settings.{name} must be a finite weight >= 0, got {value}")

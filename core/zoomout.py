@@ -1,14 +1,15 @@
 """Spectral upsampling refinement: ZoomOut (dossier §8) and the Bijective ZoomOut iteration (§9).
 
 Both alternate a vertex map recovered by nearest neighbours with a functional map one size larger.
-Iterations may run on vertex subsamples (ZoomOut §4.2.3); the last vertex map is always dense.
+ZoomOut's iterations may query a vertex sample of the shape the map starts from (ZoomOut §4.2.3), the
+images staying free among all vertices of the other; the last vertex map is always dense.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .maps import fm_from_p2p, p2p_from_fm
+from .maps import fm_from_p2p, fm_from_p2p_weighted, p2p_from_fm
 from .nn import nearest_neighbors
 
 
@@ -26,14 +27,16 @@ def zoomout(
     *,
     k_final: int,
     step: int = 1,
-    samples_1: np.ndarray | None = None,
     samples_2: np.ndarray | None = None,
-    dense: bool = True,
-) -> tuple[np.ndarray, np.ndarray]:
+    weights_2: np.ndarray | None = None,
+    dense_sizes: int = 0,
+    dense: bool | None = True,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Refine a square functional map 1 -> 2 from size k to k_final.
 
     fm_12 : (k, k); evecs_1 : (n1, >=k_final); evecs_2 : (n2, >=k_final); mass_2 : (n2,).
-    samples_1, samples_2 : optional vertex subsets (s1,), (s2,) on which the iterations run.
+    samples_2 : optional (s2,) vertices of shape 2 on which the iterations run, weights_2 their (s2,) masses
+    (core.sampling.sample_mass), dense_sizes the first sizes run on every vertex anyway; see zoomout_schedule.
     Returns (fm_12 (k_final, k_final), p2p_21 (n2,) values on shape 1), the dense map of the final fm_12;
     see zoomout_schedule for ``dense=False``.
     """
@@ -41,8 +44,8 @@ def zoomout(
     if k1 != k2:
         raise ValueError(f"zoomout expects a square functional map, got {fm_12.shape}")
     sizes = [(k, k) for k in _sizes(k1, k_final, step)[1:]]
-    return zoomout_schedule(fm_12, evecs_1, evecs_2, mass_2, sizes, samples_1=samples_1, samples_2=samples_2,
-                            dense=dense)
+    return zoomout_schedule(fm_12, evecs_1, evecs_2, mass_2, sizes, samples_2=samples_2, weights_2=weights_2,
+                            dense_sizes=dense_sizes, dense=dense)
 
 
 def zoomout_schedule(
@@ -52,17 +55,27 @@ def zoomout_schedule(
     mass_2: np.ndarray,
     sizes: list[tuple[int, int]],
     *,
-    samples_1: np.ndarray | None = None,
     samples_2: np.ndarray | None = None,
-    dense: bool = True,
-) -> tuple[np.ndarray, np.ndarray]:
+    weights_2: np.ndarray | None = None,
+    dense_sizes: int = 0,
+    dense: bool | None = True,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """ZoomOut through a list of (k1, k2) basis sizes; rectangular sizes serve partial shapes.
 
     fm_12 : (k2_0, k1_0); each iteration takes the vertex map of the current fm_12 and pulls back a
-    functional map of the next size. Returns (last fm_12, its dense p2p_21 (n2,)). With ``dense=False``
-    and both sample sets given, the vertex map of the last fm_12 is recovered on the samples only:
-    p2p_21 (s2,) holds, for each vertex samples_2[q], a vertex id of shape 1 (one of samples_1); the
-    dense search over all vertices of both shapes is most of a subsampled ZoomOut's cost.
+    functional map of the next size. Returns (last fm_12, its dense p2p_21 (n2,)).
+
+    samples_2 (s2,): the iterations query these vertices of shape 2 only, each against every vertex of shape 1,
+    and the functional map is the least-squares fit on them weighted by weights_2 (s2,), the mass of each
+    sample's cell (core.sampling.sample_mass; None: equal weights). Both halves matter (bench/README.md, ZoomOut
+    ablation): images restricted to samples of shape 1 too cost 1-60 % on some edges of the TOSCA cats and cactus,
+    where the whole map jumps to another fixed point, and unweighted least squares cost 1-2 % on FAUST.
+    The first ``dense_sizes`` sizes run on every vertex all the same: the coarse sizes decide which fixed point
+    the iteration reaches (on cactus, 4 of 34 edges ended 10-27 % behind dense ZoomOut without, none with 2),
+    and the search there costs in proportion to the small basis size.
+    With ``dense=False`` the vertex map of the last fm_12 is recovered on samples_2 only: p2p_21 (s2,) holds a
+    vertex id of shape 1 for each vertex samples_2[q]; with ``dense=None`` it is not recovered (None), for a
+    caller that recovers it otherwise (bijective_vertex_maps).
     """
     k_need_1 = max([fm_12.shape[1]] + [k1 for k1, _ in sizes])
     k_need_2 = max([fm_12.shape[0]] + [k2 for _, k2 in sizes])
@@ -70,14 +83,19 @@ def zoomout_schedule(
         raise ValueError(
             f"zoomout needs {k_need_1} and {k_need_2} eigenvectors, got {evecs_1.shape[1]} and {evecs_2.shape[1]}"
         )
-    sub = samples_1 is not None and samples_2 is not None
-    e1 = evecs_1[samples_1] if sub else evecs_1
+    sub = samples_2 is not None
     e2 = evecs_2[samples_2] if sub else evecs_2
-    for k1, k2 in sizes:
-        p2p_21 = p2p_from_fm(fm_12, e1, e2)
-        fm_12 = fm_from_p2p(p2p_21, e1[:, :k1], e2[:, :k2], None if sub else mass_2)
+    for step, (k1, k2) in enumerate(sizes):
+        if sub and step >= dense_sizes:
+            p2p_21 = p2p_from_fm(fm_12, evecs_1, e2)
+            fm_12 = fm_from_p2p_weighted(p2p_21, evecs_1[:, :k1], e2[:, :k2], weights_2)
+        else:
+            p2p_21 = p2p_from_fm(fm_12, evecs_1, evecs_2)
+            fm_12 = fm_from_p2p(p2p_21, evecs_1[:, :k1], evecs_2[:, :k2], mass_2)
+    if dense is None:
+        return fm_12, None
     if sub and not dense:
-        return fm_12, samples_1[p2p_from_fm(fm_12, e1, e2)]
+        return fm_12, p2p_from_fm(fm_12, evecs_1, e2)
     return fm_12, p2p_from_fm(fm_12, evecs_1, evecs_2)
 
 

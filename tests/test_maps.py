@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.maps import fm_from_p2p, invert_p2p, p2p_from_fm
+from core.maps import fm_from_p2p, fm_from_p2p_weighted, invert_p2p, p2p_from_fm
+from core.sampling import farthest_point_sampling, sample_mass
 from core.spectra import compute_spectrum
 from core.synthetic import make_shape
 
@@ -99,6 +100,31 @@ def test_identity_on_a_subsample_with_euclidean_least_squares(iso):
     samples = np.random.default_rng(0).choice(len(iso["evecs_1"]), 200, replace=False)
     e = iso["evecs_1"][samples]  # rows not orthonormal in any sense: only the least-squares solve gives I
     np.testing.assert_allclose(fm_from_p2p(np.arange(200), e, e, None), np.eye(K), atol=1e-9)
+
+
+def test_weighted_least_squares_on_all_vertices_with_the_mass_is_the_projection(iso):
+    # evecs are mass-orthonormal, so the normal equations' matrix is the identity
+    p2p = np.random.default_rng(1).integers(0, len(iso["evecs_1"]), len(iso["evecs_2"]))
+    np.testing.assert_allclose(fm_from_p2p_weighted(p2p, iso["evecs_1"], iso["evecs_2"], iso["mass_2"]),
+                               fm_from_p2p(p2p, iso["evecs_1"], iso["evecs_2"], iso["mass_2"]), atol=1e-9)
+
+
+def test_weighted_least_squares_recovers_the_true_map_from_a_sample(iso):
+    samples = np.random.default_rng(0).choice(len(iso["evecs_2"]), 200, replace=False)
+    weights = np.random.default_rng(1).uniform(0.5, 2.0, 200)  # any positive weights: the fit is exact
+    fm = fm_from_p2p_weighted(iso["perm"][samples], iso["evecs_1"], iso["evecs_2"][samples], weights)
+    np.testing.assert_allclose(fm, np.diag(iso["signs"]), atol=1e-8)
+
+
+def test_sample_cells_partition_the_mass():
+    shape = make_shape(900, seed=2)
+    mass = compute_spectrum(shape.vertices, shape.faces, 4).mass
+    samples = farthest_point_sampling(shape.vertices, 120)
+    cells = sample_mass(shape.vertices, mass, samples)
+    assert cells.shape == (120,) and (cells > 0).all()  # a sample lies in its own cell
+    np.testing.assert_allclose(cells.sum(), mass.sum())
+    # a sample's cell is about the area around it: no cell holds more than a few times the mean
+    assert cells.max() < 4 * cells.mean()
 
 
 @pytest.mark.parametrize("adjoint", [False, True])

@@ -9,7 +9,7 @@ from test_maps import assert_same_up_to_near_ties, permuted_copy, sign_flips
 
 from core.evaluate import mean_geodesic_error
 from core.maps import fm_from_p2p, p2p_from_fm
-from core.sampling import farthest_point_sampling
+from core.sampling import farthest_point_sampling, sample_mass
 from core.spectra import compute_spectrum
 from core.synthetic import make_pair, make_shape
 from core.zoomout import bijective_step, bijective_vertex_maps, bijective_zoomout, zoomout
@@ -86,7 +86,8 @@ def coverage(p2p, n_target):
 def test_identity_is_a_fixed_point_of_the_documented_size(iso, k0, step, subsample):
     e, m = iso["evecs_1"], iso["mass_1"]
     samples = farthest_point_sampling(iso["V1"], 300) if subsample else None
-    fm, p2p = zoomout(np.eye(k0), e, e, m, k_final=30, step=step, samples_1=samples, samples_2=samples)
+    weights = None if samples is None else sample_mass(iso["V1"], m, samples)
+    fm, p2p = zoomout(np.eye(k0), e, e, m, k_final=30, step=step, samples_2=samples, weights_2=weights)
     assert fm.shape == (30, 30)
     np.testing.assert_allclose(fm, np.eye(30), atol=1e-9)
     assert_same_up_to_near_ties(p2p, np.arange(len(e)), iso["F1"])
@@ -105,35 +106,40 @@ def test_permutation_is_recovered_from_a_small_start(iso, k0, eps):
     np.testing.assert_allclose(fm_21, np.diag(iso["signs"]), atol=1e-8)
 
 
-def test_subsampled_iterations_on_corresponding_samples_recover_the_permutation(iso):
-    samples_1 = farthest_point_sampling(iso["V1"], 300)
-    _, p2p_21 = zoomout(
-        noisy_start(iso, 6, 0.2),
-        iso["evecs_1"],
-        iso["evecs_2"],
-        iso["mass_2"],
-        k_final=K,
-        step=2,
-        samples_1=samples_1,
-        samples_2=iso["inv"][samples_1],
-    )
+@pytest.mark.parametrize("weighted", [False, True])
+def test_subsampled_iterations_recover_the_permutation(iso, weighted):
+    # the images stay free among all vertices of shape 1, so a sample of shape 2 alone loses nothing here
+    samples_2 = farthest_point_sampling(iso["V2"], 300)
+    weights_2 = sample_mass(iso["V2"], iso["mass_2"], samples_2) if weighted else None
+    _, p2p_21 = zoomout(noisy_start(iso, 6, 0.2), iso["evecs_1"], iso["evecs_2"], iso["mass_2"], k_final=K, step=2,
+                        samples_2=samples_2, weights_2=weights_2)
     assert_same_up_to_near_ties(p2p_21, iso["perm"], iso["F1"])
 
 
-def test_subsampled_iterations_on_independent_samples_stay_accurate(iso):
-    # samples that do not correspond cost accuracy, but less than half an edge length on average
-    _, p2p_21 = zoomout(
-        noisy_start(iso, 6, 0.2),
-        iso["evecs_1"],
-        iso["evecs_2"],
-        iso["mass_2"],
-        k_final=K,
-        step=2,
-        samples_1=farthest_point_sampling(iso["V1"], 300),
-        samples_2=farthest_point_sampling(iso["V2"], 300),
-    )
-    assert np.mean(p2p_21 == iso["perm"]) > 0.8
-    assert mean_geodesic_error(iso["V1"], iso["F1"], p2p_21, iso["perm"]) < 0.01
+def test_subsampled_iterations_match_dense_zoomout_on_a_deformed_pair(pair):
+    # a 300-vertex sample of the 1100 rows: the mass-weighted fit lands within a few percent of dense ZoomOut
+    a, b, sa, sb = pair["a"], pair["b"], pair["sa"], pair["sb"]
+    dense = error_on(a, zoomout(pair["fm_ab"], sa.evecs, sb.evecs, sb.mass, k_final=K, step=3)[1], pair["truth_ba"])
+    samples = farthest_point_sampling(b.vertices, 300)
+    fm, sub_ba = zoomout(pair["fm_ab"], sa.evecs, sb.evecs, sb.mass, k_final=K, step=3, samples_2=samples,
+                         weights_2=sample_mass(b.vertices, sb.mass, samples))
+    assert error_on(a, sub_ba, pair["truth_ba"]) < 1.1 * dense + 1e-3, dense
+
+
+def test_dense_sizes_run_as_dense_zoomout(pair):
+    # every size dense: exactly the dense iteration, whatever the samples; none: the sampled one differs
+    a, b, sa, sb = pair["a"], pair["b"], pair["sa"], pair["sb"]
+    samples = farthest_point_sampling(b.vertices, 300)
+    weights = sample_mass(b.vertices, sb.mass, samples)
+    fm_dense, p2p_dense = zoomout(pair["fm_ab"], sa.evecs, sb.evecs, sb.mass, k_final=K, step=3)
+    n_sizes = len(range(6, K, 3))
+    fm_all, p2p_all = zoomout(pair["fm_ab"], sa.evecs, sb.evecs, sb.mass, k_final=K, step=3, samples_2=samples,
+                              weights_2=weights, dense_sizes=n_sizes)
+    np.testing.assert_allclose(fm_all, fm_dense, atol=1e-12)
+    np.testing.assert_array_equal(p2p_all, p2p_dense)
+    fm_none, _ = zoomout(pair["fm_ab"], sa.evecs, sb.evecs, sb.mass, k_final=K, step=3, samples_2=samples,
+                         weights_2=weights)
+    assert not np.allclose(fm_none, fm_dense)
 
 
 def test_zoomout_improves_a_coarse_map_on_a_deformed_pair(pair):
@@ -293,8 +299,9 @@ def test_zoomout_from_vertex_maps_ignores_eigenvector_signs(pair, flipped, subsa
 
     def chain(evecs_a, evecs_b):
         fm_ab = fm_from_p2p(pair["p2p_ba"], evecs_a[:, :8], evecs_b[:, :8], pair["sb"].mass)
+        weights_b = None if samples_b is None else sample_mass(pair["b"].vertices, pair["sb"].mass, samples_b)
         _, p2p_ba = zoomout(
-            fm_ab, evecs_a, evecs_b, pair["sb"].mass, k_final=K, step=4, samples_1=samples_a, samples_2=samples_b
+            fm_ab, evecs_a, evecs_b, pair["sb"].mass, k_final=K, step=4, samples_2=samples_b, weights_2=weights_b
         )
         return p2p_ba
 
@@ -321,17 +328,15 @@ def test_bijective_zoomout_ignores_eigenvector_signs(pair, flipped, subsample):
 
 def test_sampled_zoomout_without_the_dense_pass_gives_the_same_functional_map(pair):
     """dense=False stops before the dense search: same final functional map, its vertex map on the samples
-    (values among the other shape's samples), and the dense map recovered from it equals dense=True's."""
+    (the dense map's values there, any vertex of a), and the dense map recovered from it equals dense=True's."""
     from core.maps import p2p_from_fm
-    from core.sampling import farthest_point_sampling
 
-    a, b, sa, sb = pair["a"], pair["b"], pair["sa"], pair["sb"]
+    b, sa, sb = pair["b"], pair["sa"], pair["sb"]
     fm_ab = pair["fm_ab"]
-    s_a = farthest_point_sampling(a.vertices, 300, seed=0)
     s_b = farthest_point_sampling(b.vertices, 300, seed=0)
-    args = dict(k_final=20, step=5, samples_1=s_a, samples_2=s_b)
+    args = dict(k_final=20, step=5, samples_2=s_b, weights_2=sample_mass(b.vertices, sb.mass, s_b))
     fm_dense, p2p_dense = zoomout(fm_ab, sa.evecs, sb.evecs, sb.mass, **args)
     fm_sparse, p2p_samples = zoomout(fm_ab, sa.evecs, sb.evecs, sb.mass, dense=False, **args)
     np.testing.assert_array_equal(fm_dense, fm_sparse)
-    assert p2p_samples.shape == (300,) and np.isin(p2p_samples, s_a).all()
+    np.testing.assert_array_equal(p2p_samples, p2p_dense[s_b])
     np.testing.assert_array_equal(p2p_from_fm(fm_sparse, sa.evecs, sb.evecs), p2p_dense)
