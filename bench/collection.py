@@ -22,7 +22,8 @@ pyFM's pairwise ZoomOut, and our groupwise and roi stages at the default CCLB si
 pyFM's final sizes K = 80, M = 72). Our times include the vertex maps each row scores (they are computed
 on request); on the camel the groupwise row is timed by its own run with `last_stage="groupwise"` (no ROI
 transfer, no localized harmonics: what pyFM's consistent ZoomOut computes too), checked to give the same maps
-as the full run. Targets are printed as PASS/FAIL, not asserted; the exit status is 0.
+as the full run. On cactus and the cats also the pairwise stage per edge against pyFM's dense ZoomOut from our fitted functional
+map (issue 16, bench/dense_zoomout.py). Targets are printed as PASS/FAIL, not asserted; the exit status is 0.
 
     .venv/bin/python bench/collection.py [--data ../shared/data] [--shapes N]
                                          [--only camel|cactus|cats|pfarm-13-2|pfarm-SPRING0028|demo-partial]
@@ -55,10 +56,10 @@ from bench.datasets import (  # noqa: E402
 )
 from bench.dense_zoomout import print_refinement_targets, pyfm_dense_zoomout, refinement_targets  # noqa: E402
 from core import Settings, refine_collection  # noqa: E402
+from core.evaluate import cycle_error, normalization_scale, pointwise_geodesic_error  # noqa: E402
 from core.mesh import p2p_to_user  # noqa: E402
 from core.pairmaps import prepare_shape  # noqa: E402
 from core.pairwise import match_prepared, prepare_full_shape  # noqa: E402
-from core.evaluate import cycle_error, normalization_scale, pointwise_geodesic_error  # noqa: E402
 from core.sampling import farthest_point_sampling  # noqa: E402
 from core.spectra import clear_cache  # noqa: E402
 from core.synthetic import ball_roi_faces, make_collection  # noqa: E402

@@ -36,9 +36,9 @@ sys.path.insert(0, str(REPO_ROOT))
 from bench.datasets import DEFAULT_DATA_DIR, faust_pairs, load_faust_shape, read_vts, skip_if_missing  # noqa: E402
 from bench.dense_zoomout import print_refinement_targets, pyfm_dense_zoomout, refinement_targets  # noqa: E402
 from core import Settings, match_pair  # noqa: E402
+from core.evaluate import pointwise_geodesic_error  # noqa: E402
 from core.mesh import p2p_to_user  # noqa: E402
 from core.pairmaps import prepare_shape  # noqa: E402
-from core.evaluate import pointwise_geodesic_error  # noqa: E402
 from core.spectra import clear_cache  # noqa: E402
 
 # The data README's settings, shared by both libraries.
@@ -240,9 +240,10 @@ def print_report(records, summary, targets):
     for key, label in METHODS:
         sec = summary[key]["seconds_per_pair"]
         print(f"{label:<12}" + "".join(f"{sec[s]:>17.2f}" for s in stages))
-    print("(pyFM 'initial' = fit + its vertex map; the K=60 row reuses the K=35 run's spectra; pyFM's dense ZoomOut from "
-          "our map: " + ", ".join(f"{label} {summary[key]['seconds_per_pair']['pyfm_dense_zoomout']:.2f} s"
-                                  for key, label in METHODS[1:]) + ")")
+    print("(pyFM 'initial' = fit + its vertex map; ours 'descriptors' = descriptors, the fit's operators and ZoomOut's "
+          "vertex samples;\n the K=60 row reuses the K=35 run's spectra; pyFM's dense ZoomOut from our map: "
+          + ", ".join(f"{label} {summary[key]['seconds_per_pair']['pyfm_dense_zoomout']:.2f} s"
+                      for key, label in METHODS[1:]) + ")")
     print()
     for key, label in METHODS:
         flipped = [

@@ -1,8 +1,8 @@
 """Bench: where sampled ZoomOut loses accuracy against a dense ZoomOut from the same start (issue 16 ablation).
 
-Per directed edge, our fitted functional map (core.pairwise.match_prepared, the pairwise stage's fit) is refined
-K -> 100 (step 5) by variants of the iteration, all in our bases, and each refined map a -> b is scored against
-the truth (geodesic on b / sqrt(area(b)), heat method). Variants:
+Per pair, our fitted functional map (core.pairwise.match_prepared, the pairwise stage's fit) is refined K -> 100
+(step 5) in both directions by variants of the iteration, all in our bases, and each refined map a -> b is
+scored against the truth (geodesic on b / sqrt(area(b)), heat method). Per direction:
 
 - `pyfm_dense`: pyFM's `zoomout_refine` on every vertex (bench/dense_zoomout.py), the reference;
 - `dense`: ours on every vertex (`zoomout_samples=0`), which must equal it;
@@ -11,21 +11,25 @@ the truth (geodesic on b / sqrt(area(b)), heat method). Variants:
 - `q1500`: queries on 1500 samples of a, images free among all vertices of b, unweighted least squares;
 - `q1500w`: as q1500 with each sample weighted by its cell mass (core.sampling.sample_mass);
 - `q1500w+polish`: q1500w, then one more dense iteration at size 100;
-- `q1500w+tail2`, `q1500w+head1`, `q1500w+head3`: q1500w with its last two, first one or first three sizes on
+- `q1500w+tail2`, `q1500w+head1`, `q1500w+head2`: q1500w with its last two, first one or first two sizes on
   every vertex;
-- `default`: `core.zoomout` with the default Settings (q1500w with its first `zoomout_dense_sizes` = 2 sizes on
-  every vertex);
-- `q1000w+head2`: the default on 1000 samples.
+- `q1000w+head1`: q1500w+head1 on 1000 samples.
+Per pair (core.pairwise.refine_pair, both directions' final functional maps recovering the vertex maps together
+with the bijectivity weight w, Settings.zoomout_bijective_final):
+- `default`: the default Settings (q1500w+head1, w = 0.5);
+- `head0+bij`, `head2+bij`: no dense size, two dense sizes; `head1+bij0.25`: w = 0.25.
 
 Per variant: mean error, ratio (ours + 1e-4) / (pyfm_dense + 1e-4) on the median edge and the share of edges
-within 1.1x (issue 16's targets), seconds per direction. Collections: the FAUST pairs of bench/pairwise.py
-(`faust`, one direction per pair, fit K = 35 or 60), the TOSCA cats and cactus (`cats`, `cactus`: the network
-edges of core.network.network_edges, both directions, fit K = 60).
+within 1.1x (issue 16's targets), seconds per direction (per pair / 2 for the pair variants). Collections: the
+FAUST pairs of bench/pairwise.py (`faust`, fit K = 35 or 60, fitted A -> B), the TOSCA cats and cactus (`cats`,
+`cactus`: the network pairs of core.network.network_edges, fitted j -> i for i < j as the pairwise stage does,
+fit K = 60).
 
     .venv/bin/python bench/zoomout_ablation.py --collection faust --fit-k 35 [--json out/ablation_faust35.json]
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -52,13 +56,12 @@ from core.maps import fm_from_p2p, fm_from_p2p_weighted, p2p_from_fm  # noqa: E4
 from core.mesh import p2p_to_user  # noqa: E402
 from core.network import network_edges  # noqa: E402
 from core.pairmaps import prepare_shape  # noqa: E402
-from core.pairwise import match_prepared, prepare_full_shape  # noqa: E402
-from core.sampling import farthest_point_sampling, sample_mass  # noqa: E402
+from core.pairwise import match_prepared, prepare_full_shape, refine_pair  # noqa: E402
+from core.sampling import sample_mass  # noqa: E402
 from core.zoomout import zoomout  # noqa: E402
 
 K_FINAL = 100
 STEP = 5
-DEFAULTS = Settings()
 
 
 def load(collection, data_dir):
@@ -102,7 +105,7 @@ def sampled_zoomout(fm_ba, evecs_b, evecs_a, mass_a, samples_a, weights_a, *, im
     return p2p
 
 
-def variants(fm_ba, a, b):
+def direction_variants(fm_ba, a, b):
     """{name: (p2p_ab (n_a,) clean ids, seconds)} for one direction a -> b from fm_ba (k, k)."""
     sa, sb = a.spectrum, b.spectrum
     out = {}
@@ -113,21 +116,36 @@ def variants(fm_ba, a, b):
 
     timed("pyfm_dense", lambda: pyfm_dense_zoomout(fm_ba.T, sa, sb, K_FINAL, STEP))
     timed("dense", lambda: zoomout(fm_ba, sb.evecs, sa.evecs, sa.mass, k_final=K_FINAL, step=STEP)[1])
-    order_a = farthest_point_sampling(a.vertices, DEFAULTS.zoomout_samples)
-    order_b = farthest_point_sampling(b.vertices, 1500)
+    order_a = a.samples  # the default samples (Settings.zoomout_samples), their cell masses
+    order_b = b.samples
     w1000 = sample_mass(a.vertices, sa.mass, order_a[:1000])  # an FPS prefix is the smaller FPS
-    w1500 = sample_mass(a.vertices, sa.mass, order_a)
     args = (fm_ba, sb.evecs, sa.evecs, sa.mass)
     timed("both_s1500", lambda: sampled_zoomout(*args, order_a, None, images_on=order_b))
     timed("q1500", lambda: sampled_zoomout(*args, order_a, None))
-    timed("q1500w", lambda: sampled_zoomout(*args, order_a, w1500))
-    timed("q1500w+polish", lambda: sampled_zoomout(*args, order_a, w1500, polish=1))
-    timed("q1500w+tail2", lambda: sampled_zoomout(*args, order_a, w1500, tail=2))
-    timed("q1500w+head1", lambda: sampled_zoomout(*args, order_a, w1500, head=1))
-    timed("default", lambda: zoomout(*args, k_final=K_FINAL, step=STEP, samples_2=order_a, weights_2=w1500,
-                                     dense_sizes=DEFAULTS.zoomout_dense_sizes)[1])
-    timed("q1500w+head3", lambda: sampled_zoomout(*args, order_a, w1500, head=3))
-    timed("q1000w+head2", lambda: sampled_zoomout(*args, order_a[:1000], w1000, head=2))
+    timed("q1500w", lambda: sampled_zoomout(*args, order_a, a.sample_weights))
+    timed("q1500w+polish", lambda: sampled_zoomout(*args, order_a, a.sample_weights, polish=1))
+    timed("q1500w+tail2", lambda: sampled_zoomout(*args, order_a, a.sample_weights, tail=2))
+    timed("q1500w+head1", lambda: sampled_zoomout(*args, order_a, a.sample_weights, head=1))
+    timed("q1500w+head2", lambda: sampled_zoomout(*args, order_a, a.sample_weights, head=2))
+    timed("q1000w+head1", lambda: sampled_zoomout(*args, order_a[:1000], w1000, head=1))
+    return out
+
+
+PAIR_VARIANTS = {
+    "default": {},
+    "head0+bij": {"zoomout_dense_sizes": 0},
+    "head2+bij": {"zoomout_dense_sizes": 2},
+    "head1+bij0.25": {"zoomout_bijective_final": 0.25},
+}
+
+
+def pair_variants(pm, a, b, settings):
+    """{name: ((p2p_ab (n_a,), p2p_ba (n_b,)) clean ids, seconds per direction)} by refine_pair."""
+    out = {}
+    for name, change in PAIR_VARIANTS.items():
+        t = time.perf_counter()
+        maps = refine_pair(pm.initial_ab, pm.initial_ba, pm.fm_ab, a, b, dataclasses.replace(settings, **change))
+        out[name] = (maps, (time.perf_counter() - t) / 2)
     return out
 
 
@@ -150,23 +168,23 @@ def main(argv=None):
         return prepared[i]
 
     records = []
-    fits = {}
-    for a, b in edges:
+    pairs = sorted({(a, b) if args.collection == "faust" else (max(a, b), min(a, b)) for a, b in edges})
+    for i, j in pairs:
         # the network fits each unordered pair once, j -> i for i < j; FAUST pairs are fitted as listed
-        i, j = (a, b) if args.collection == "faust" else (max(a, b), min(a, b))
-        if (i, j) not in fits:
-            fits[(i, j)] = match_prepared(prepare(i), prepare(j), settings).fm_ab
-        fm_ij = fits[(i, j)]
-        fm_ba = fm_ij if (b, a) == (i, j) else fm_ij.T  # the start of the map a -> b is the fm b -> a
-        V_b, F_b = shapes[b]
-        rec = {"edge": [a, b]}
-        for name, (p2p, seconds) in variants(fm_ba, prepare(a), prepare(b)).items():
-            user = p2p_to_user(p2p, cleans[a], cleans[b])
-            rec[name] = {"error": float(pointwise_geodesic_error(V_b, F_b, user[rows[a]], rows[b]).mean()),
-                         "seconds": seconds}
-        records.append(rec)
-        print(f"{names[a]} -> {names[b]}: " + " ".join(f"{k} {v['error']:.4f}" for k, v in rec.items() if k != "edge"),
-              flush=True)
+        pm = match_prepared(prepare(i), prepare(j), settings)
+        by_pair = pair_variants(pm, prepare(i), prepare(j), settings)
+        for a, b, fm_ba, side in ((i, j, pm.fm_ab.T, 0), (j, i, pm.fm_ab, 1)):
+            V_b, F_b = shapes[b]
+            found = {**direction_variants(fm_ba, prepare(a), prepare(b)),
+                     **{name: (maps[side], sec) for name, (maps, sec) in by_pair.items()}}
+            rec = {"edge": [a, b]}
+            for name, (p2p, seconds) in found.items():
+                user = p2p_to_user(p2p, cleans[a], cleans[b])
+                rec[name] = {"error": float(pointwise_geodesic_error(V_b, F_b, user[rows[a]], rows[b]).mean()),
+                             "seconds": seconds}
+            records.append(rec)
+            print(f"{names[a]} -> {names[b]}: " + " ".join(
+                f"{k} {v['error']:.4f}" for k, v in rec.items() if k != "edge"), flush=True)
     summary = {}
     ref = [r["pyfm_dense"]["error"] for r in records]
     print(f"\n{args.collection}, fit K = {args.fit_k}, {len(records)} edges, ZoomOut -> {K_FINAL} step {STEP}")

@@ -128,7 +128,7 @@ def test_subsampled_iterations_match_dense_zoomout_on_a_deformed_pair(pair):
 
 def test_dense_sizes_run_as_dense_zoomout(pair):
     # every size dense: exactly the dense iteration, whatever the samples; none: the sampled one differs
-    a, b, sa, sb = pair["a"], pair["b"], pair["sa"], pair["sb"]
+    b, sa, sb = pair["b"], pair["sa"], pair["sb"]
     samples = farthest_point_sampling(b.vertices, 300)
     weights = sample_mass(b.vertices, sb.mass, samples)
     fm_dense, p2p_dense = zoomout(pair["fm_ab"], sa.evecs, sb.evecs, sb.mass, k_final=K, step=3)
