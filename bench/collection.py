@@ -22,8 +22,9 @@ pyFM's pairwise ZoomOut, and our groupwise and roi stages at the default CCLB si
 pyFM's final sizes K = 80, M = 72). Our times include the vertex maps each row scores (they are computed
 on request); on the camel the groupwise row is timed by its own run with `last_stage="groupwise"` (no ROI
 transfer, no localized harmonics: what pyFM's consistent ZoomOut computes too), checked to give the same maps
-as the full run. On cactus and the cats also the pairwise stage per edge against pyFM's dense ZoomOut from our fitted functional
-map (issue 16, bench/dense_zoomout.py). Targets are printed as PASS/FAIL, not asserted; the exit status is 0.
+as the full run. On cactus and the cats also the pairwise stage per edge against pyFM's dense ZoomOut from our
+fitted functional map (issue 16, bench/dense_zoomout.py). Targets are printed as PASS/FAIL, not asserted; the exit
+status is 0.
 
     .venv/bin/python bench/collection.py [--data ../shared/data] [--shapes N]
                                          [--only camel|cactus|cats|pfarm-13-2|pfarm-SPRING0028|demo-partial]
