@@ -33,9 +33,9 @@ class Settings:
       zoomout_step: growth of the basis per iteration.
       zoomout_samples: vertices (farthest-point samples) of the shape a map starts from that the iterations
         query, each against every vertex of the other shape, with a least-squares fit weighted by each sample's
-        cell mass; 0 = all vertices. The final vertex map is always dense. At 1500 the refined maps match a
-        dense ZoomOut from the same start (median edge 0.998-0.999 x on FAUST and the TOSCA cats; the ablation
-        is in bench/README.md).
+        cell mass; 0 = all vertices. The final vertex map is always dense. At 1500, with the two settings below,
+        the median edge's error is 0.990-1.000 x a dense ZoomOut's from the same start on FAUST, the TOSCA cats
+        and cactus (the ablation is in bench/README.md).
       zoomout_dense_sizes: the first sizes of the iteration that run on every vertex even so: they decide which
         fixed point ZoomOut reaches (without, 4 of the 34 cactus edges ended 10-27 % behind a dense ZoomOut).
       zoomout_bijective_final: weight of the bijectivity term when a pair's two final functional maps recover its

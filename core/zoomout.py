@@ -71,8 +71,9 @@ def zoomout_schedule(
     ablation): images restricted to samples of shape 1 too cost 1-60 % on some edges of the TOSCA cats and cactus,
     where the whole map jumps to another fixed point, and unweighted least squares cost 1-2 % on FAUST.
     The first ``dense_sizes`` sizes run on every vertex all the same: the coarse sizes decide which fixed point
-    the iteration reaches (on cactus, 4 of 34 edges ended 10-27 % behind dense ZoomOut without, none with 2),
-    and the search there costs in proportion to the small basis size.
+    the iteration reaches (on cactus, 4 of 34 edges ended 10-27 % behind dense ZoomOut without, none with 2, nor
+    with 1 and match_pair's bijective final recovery),
+    and the search there is the cheapest, its basis being smallest.
     With ``dense=False`` the vertex map of the last fm_12 is recovered on samples_2 only: p2p_21 (s2,) holds a
     vertex id of shape 1 for each vertex samples_2[q]; with ``dense=None`` it is not recovered (None), for a
     caller that recovers it otherwise (bijective_vertex_maps).
