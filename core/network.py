@@ -19,9 +19,8 @@ from .diskcache import content_key
 from .executor import Failure, Task
 from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import MeshReport, p2p_from_user
-from .pairwise import PairMaps, PreparedShape, match_pair, match_prepared, prepare_full_shape, zoomout_samples
+from .pairwise import PairMaps, PreparedShape, match_pair, match_prepared, prepare_full_shape, weighted_samples
 from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings
-from .sampling import sample_mass
 from .settings import Settings
 from .spectra import Spectrum
 from .zoomout import zoomout
@@ -332,10 +331,9 @@ def refine_given(initial, members, prepared, parts, settings, runner, report, wa
 
     edges = sorted(e for e in initial if not (parts[e[0]] or parts[e[1]]))
     if edges:
-        samples = {i: zoomout_samples(m.vertices, settings) for i, m in members.items()}
-        weights = {i: None if samples[i] is None else sample_mass(m.vertices, m.spectrum.mass, samples[i])
-                   for i, m in members.items()}
-        tasks = [Task(_zoomout_task, (initial[(i, j)], prepared[i], prepared[j], samples[i], weights[i], settings),
+        sets = {i: weighted_samples(m.vertices, m.spectrum.mass, settings) for i, m in members.items()}
+        samples = {i: ids for i, (ids, _) in sets.items()}
+        tasks = [Task(_zoomout_task, (initial[(i, j)], prepared[i], prepared[j], *sets[i], settings),
                       f"edge-{i}-{j}", f"ZoomOut {members[i].name} -> {members[j].name}") for i, j in edges]
         for (i, j), (fm_ji, p2p_ij) in zip(edges, runner.fetch(runner.run(tasks, progress)), strict=True):
             if samples[i] is None:

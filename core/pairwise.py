@@ -97,8 +97,7 @@ def prepare_full_shape(
     ops = shape_operators(
         vertices, faces, spec.evals[:k], spec.evecs[:, :k], spec.mass, descr, orientation=settings.w_orient > 0
     )
-    samples = zoomout_samples(vertices, settings)
-    weights = None if samples is None else sample_mass(vertices, spec.mass, samples)
+    samples, weights = weighted_samples(vertices, spec.mass, settings)
     return PreparedShape(report.name, vertices, faces, report, spec, ops, samples, weights)
 
 
@@ -199,6 +198,13 @@ def zoomout_samples(vertices: np.ndarray, settings: Settings) -> np.ndarray | No
     if not settings.zoomout_samples or settings.zoomout_samples >= len(vertices):
         return None
     return farthest_point_sampling(vertices, settings.zoomout_samples, seed=settings.seed)
+
+
+def weighted_samples(vertices: np.ndarray, mass: np.ndarray, settings: Settings):
+    """(samples (s,), their cell masses (s,)) ZoomOut queries from a shape (vertices (N, 3), mass (N,)), or
+    (None, None) when it runs on every vertex."""
+    samples = zoomout_samples(vertices, settings)
+    return samples, None if samples is None else sample_mass(vertices, mass, samples)
 
 
 def refine_pair(
