@@ -58,8 +58,9 @@ def refine_collection(
     """Refine dense correspondences across a collection, most accurately on the reference's ROI.
 
     shapes : list of (vertices (N_i, 3), faces (F_i, 3)); shapes[0] is the reference (full). With
-      ``partial=True`` the instances may be partial scans, all in the reference's length unit; a list of one
-      bool per shape (False for the reference) says which may be (the others are matched as full shapes).
+      ``partial=True`` the instances may be partial scans, in any length unit (each scan's scale against the
+      reference is estimated, core.partial.estimate_part_scale); a list of one bool per shape (False for the
+      reference) says which may be (the others are matched as full shapes).
     roi_faces : (f,) int face ids on shapes[0].
     initial_maps : optional {(i, j): (N_i,) int vertex ids on shape j}; replaces the automatic initial maps,
       and its keys define the network (a connected graph containing the reference).
@@ -123,11 +124,11 @@ def refine_collection(
     t = time.perf_counter()
     if initial_maps is None:
         edges = [(i, j) for i, j in network_edges(n) if i in members and j in members]
-        initial, refined, covered, edge_status = match_network(members, prepared_handles, edges, parts, settings,
-                                                               runner, report, warnings, _disk_cache(cache),
-                                                               pair_landmarks)
+        initial, refined, covered, edge_info = match_network(members, prepared_handles, edges, parts, settings,
+                                                             runner, report, warnings, _disk_cache(cache),
+                                                             pair_landmarks)
     else:
-        edge_status = {}
+        edge_info = {}
         initial = check_initial_maps(initial_maps, members, cleans, n, failed, warnings)
         refined, covered = refine_given(initial, members, prepared_handles, parts, settings, runner, report,
                                         warnings)
@@ -191,7 +192,9 @@ def refine_collection(
     if partial and last_stage != "pairwise":
         for i in range(1, n):
             if parts[order[i]] and (i, 0) in refined and covered.get(i) is not None:
-                trusted[i] = trusted_vertices(members[i], members[0], refined[(i, 0)], settings.partial_trust_tol)
+                scale = edge_info.get((order[i], 0), {}).get("diagnostics", {}).get("scale", 1.0)
+                trusted[i] = trusted_vertices(members[i], members[0], refined[(i, 0)], settings.partial_trust_tol,
+                                              scale)
     report(1.0, "done")
 
     diagnostics = {
@@ -203,7 +206,7 @@ def refine_collection(
         "local_cclb": None if local_cclb is None else _cclb_diagnostics(local_cclb),
         "settings": settings.as_dict(),
         "last_stage": last_stage,
-        "pairwise_edges": [{"shapes": [a, b], "status": s} for (a, b), s in sorted(edge_status.items())],
+        "pairwise_edges": [{"shapes": [a, b], **e} for (a, b), e in sorted(edge_info.items())],
     }
     return CollectionResult(
         names=names,

@@ -224,9 +224,10 @@ def _targets(network, covered: dict | None) -> dict | None:
     return {(i, j): covered[i] for i, j in network if j == 0 and covered.get(i) is not None}
 
 
-def trusted_vertices(part, reference, p2p: np.ndarray, tol: float) -> np.ndarray:
+def trusted_vertices(part, reference, p2p: np.ndarray, tol: float, scale: float = 1.0) -> np.ndarray:
     """(N_part,) bool: the part's vertices whose pairwise image p2p (vertex ids on the reference) a smooth
-    deformation of the part reproduces within ``tol`` mean edge lengths of the reference.
+    deformation of the part reproduces within ``tol`` mean edge lengths of the reference. scale: the part's
+    units per reference unit (its pair's estimated scale); the part is brought to the reference's units first.
 
     The deformation is the rigid motion best carrying the part onto its images plus the mass-weighted
     least-squares displacement spanned by the part's first TRUST_FIELD_K eigenfunctions (as in the extrinsic
@@ -235,7 +236,7 @@ def trusted_vertices(part, reference, p2p: np.ndarray, tol: float) -> np.ndarray
     """
     if tol <= 0:
         return np.zeros(part.n, dtype=bool)
-    X, Y = part.vertices, reference.vertices[p2p]
+    X, Y = part.vertices / scale, reference.vertices[p2p]
     rotation, translation = rigid_fit(X, Y)
     aligned = X @ rotation.T + translation
     phi, mass = part.spectrum.evecs[:, :TRUST_FIELD_K], part.spectrum.mass

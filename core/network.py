@@ -10,6 +10,7 @@ Shapes enter as ``Member``s: validated meshes with their spectra in the collecti
 
 from __future__ import annotations
 
+import json
 from collections import deque
 from dataclasses import dataclass
 
@@ -150,10 +151,14 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
     settings of this stage, the fit's start, its landmarks) it holds is read from it instead of matched.
     landmarks : optional {(i, 0): ((l,) vertex ids on shape i, (l,) their partners on the reference)} (full
     shapes): those pairs are fitted with landmark descriptors and both orientations (core.pairwise.match_prepared).
-    Returns (initial, refined, covered, {(a, b): "computed", "cached" or "failed"} per matched pair).
+    A partial scan's Member.ratio is set in the reference's units once its pair with the reference gives its
+    scale (the scan may be in other units). Returns (initial, refined, covered, edges): edges {(a, b):
+    {"status": "computed", "cached" or "failed", "diagnostics": what the pair's match reports (a partial pair:
+    its scale, initialiser, alignment inliers; a full pair with landmarks: its orientation), plain JSON values
+    only}} per matched pair.
     """
     pairs = sorted({(min(i, j), max(i, j)) for i, j in edges})
-    initial, refined, covered, status = {}, EdgeMaps(), {}, {}
+    initial, refined, covered, info = {}, EdgeMaps(), {}, {}
     ready = {}
     full_pairs = [(i, j) for i, j in pairs if not (parts[i] or parts[j])]
     if full_pairs:
@@ -209,7 +214,8 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
             if cache is not None and not isinstance(pm, Failure):
                 cache.store(keys[pair], _pair_arrays(pm))
         for (a, b), pm in results.items():
-            status[(a, b)] = "failed" if isinstance(pm, Failure) else "computed" if (a, b) in computed else "cached"
+            status = "failed" if isinstance(pm, Failure) else "computed" if (a, b) in computed else "cached"
+            info[(a, b)] = {"status": status, "diagnostics": {} if isinstance(pm, Failure) else _plain(pm.diagnostics)}
             if isinstance(pm, Failure):
                 warnings.append(f"matching {members[a].name} <-> {members[b].name} failed: {pm.reason}")
                 continue
@@ -217,17 +223,19 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
             if b == 0:
                 if pair_partial[(a, b)]:
                     covered[a] = pm.covered_b
+                    # the part's area share in the reference's units, from its scale (part units per reference unit)
+                    members[a].ratio /= info[(a, b)]["diagnostics"].get("scale", 1.0) ** 2
                 else:
                     fm_to_ref[a] = pm.fm_ab
             initial[(a, b)], initial[(b, a)] = pm.initial_ab, pm.initial_ba
             refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
         done[0] += len(wave)
-    return initial, refined, covered, status
+    return initial, refined, covered, info
 
 
 # the settings read after the pairwise stage: changing them keeps a cached edge valid
 _LATER_SETTINGS = ("cclb_", "lmh_", "roi_", "latent_", "cycle_weights", "partial_trust_tol")
-_EDGE_CACHE_VERSION = "pairwise-edge-1"
+_EDGE_CACHE_VERSION = "pairwise-edge-2"  # 2: the pair's diagnostics are kept
 
 
 def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Settings, start, extra: tuple) -> str:
@@ -239,10 +247,21 @@ def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Setti
 def _pair_arrays(pm: PairMaps) -> dict:
     """What the collection keeps of a matched pair, as arrays for core.diskcache."""
     arrays = {"initial_ab": pm.initial_ab, "initial_ba": pm.initial_ba, "refined_ab": pm.refined_ab,
-              "refined_ba": pm.refined_ba, "fm_ab": pm.fm_ab, "warnings": np.array(pm.warnings, dtype=str)}
+              "refined_ba": pm.refined_ba, "fm_ab": pm.fm_ab, "warnings": np.array(pm.warnings, dtype=str),
+              "diagnostics": np.array(json.dumps(_plain(pm.diagnostics)))}
     if pm.covered_b is not None:
         arrays["covered_b"] = pm.covered_b
     return arrays
+
+
+def _plain(diagnostics: dict) -> dict:
+    """A pair's diagnostics as plain JSON values (numpy scalars and arrays as numbers and lists)."""
+    def builtin(value):
+        if isinstance(value, (np.generic, np.ndarray)):
+            return value.tolist()
+        raise TypeError(f"{type(value).__name__} in a pair's diagnostics")
+
+    return json.loads(json.dumps(diagnostics, default=builtin))
 
 
 def _cached_pair(arrays: dict | None) -> PairMaps | None:
@@ -250,7 +269,7 @@ def _cached_pair(arrays: dict | None) -> PairMaps | None:
         return None
     return PairMaps(arrays["initial_ab"], arrays["initial_ba"], arrays["refined_ab"], arrays["refined_ba"],
                     arrays["fm_ab"], reports=(), warnings=[str(w) for w in arrays["warnings"]],
-                    covered_b=arrays.get("covered_b"))
+                    covered_b=arrays.get("covered_b"), diagnostics=json.loads(str(arrays["diagnostics"])))
 
 
 def _full_shape_task(prepared, settings: Settings) -> PreparedShape:
@@ -395,10 +414,11 @@ def _partial_refine_task(prepared_m, prepared_f, p2p_mf, p2p_fm, settings: Setti
 
 
 def part_and_full(members, i: int, j: int) -> tuple[int, int]:
-    """(part, full) of a partial pair: the reference is always full, otherwise the smaller shape is the part."""
+    """(part, full) of a partial pair: the reference is always full, otherwise the shape covering less of the
+    reference's area (Member.ratio, in the reference's units once its scale is known) is the part."""
     if 0 in (i, j):
         return (j, i) if i == 0 else (i, j)
-    return (i, j) if members[i].spectrum.scale < members[j].spectrum.scale else (j, i)
+    return (i, j) if members[i].ratio < members[j].ratio else (j, i)
 
 
 def renumbered(maps: dict, position: dict) -> dict:

@@ -147,3 +147,24 @@ def test_refine_collection_matches_a_scan_in_mm_and_fails_another_object():
         before = _error(ref, base.vertex_map(k, 0, "pairwise"), col.truth(k, 0))
         after = _error(ref, res.vertex_map(k, 0, "pairwise"), col.truth(k, 0))
         assert after <= 1.1 * before, (k, after, before)
+
+
+def test_every_stage_of_a_scan_in_mm_is_as_good_as_in_the_reference_units():
+    """The groupwise and roi stages take a scan's areas and trusted vertices in the reference's units: a collection
+    whose second scan is in mm gives every stage's maps of that scan as good as the same collection in metres, and
+    the pair's estimated scale is in the run's diagnostics."""
+    col = make_collection(3, 900, seed=4, partial=True)
+    shapes = [(s.vertices, s.faces) for s in col.shapes]
+    roi = np.arange(len(col.shapes[0].faces) // 10)
+    settings = Settings(fit_k=20, zoomout_k_final=30, cclb_k=20, lmh_k=10, lmh_m=5)
+    base = refine_collection(shapes, roi, partial=True, settings=settings)
+    mm = [shapes[0], shapes[1], (shapes[2][0] * 1000.0, shapes[2][1])]
+    res = refine_collection(mm, roi, partial=True, settings=settings)
+    edge = next(e for e in res.diagnostics["pairwise_edges"] if e["shapes"] == [2, 0])
+    assert edge["diagnostics"]["scale"] == pytest.approx(1000.0, rel=0.05)
+    assert "scale" in next(e for e in base.diagnostics["pairwise_edges"] if e["shapes"] == [1, 0])["diagnostics"]
+    ref = col.shapes[0]
+    for stage in ("pairwise", "groupwise", "roi"):
+        before = _error(ref, base.vertex_map(2, 0, stage), col.truth(2, 0))
+        after = _error(ref, res.vertex_map(2, 0, stage), col.truth(2, 0))
+        assert after <= 1.1 * before + 1e-3, (stage, after, before)
