@@ -214,6 +214,19 @@ def test_numpy_pins_cover_both_blender_numpy_lines():
     }
 
 
+def test_the_tests_run_the_versions_the_zips_bundle():
+    """What ships is what is tested: every wheel pinned for the zips (requirements/wheels.txt) is installed here at
+    that version, and the dev pins name the same versions."""
+    from importlib.metadata import version
+
+    bundled = _read_pins("wheels.txt")
+    for name in ("core.txt", "core-numpy2.txt"):
+        pins = _read_pins(name)
+        assert {k: str(pins[k]) for k in bundled} == {k: str(v) for k, v in bundled.items()}, f"requirements/{name}"
+    installed = {key: Version(version(key)) for key in bundled}
+    assert installed == {key: _pinned_version(req) for key, req in bundled.items()}
+
+
 @pytest.mark.parametrize("extra", ["dev", "bench"])
 def test_tool_requirements_match_pyproject_extras(extra):
     extras = PYPROJECT["project"]["optional-dependencies"][extra]
