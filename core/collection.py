@@ -10,11 +10,12 @@ asked for (core.result). Every vertex map follows the API's rule: ``(i, j)`` is 
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
 
-from .diskcache import DiskCache
+from .diskcache import DiskCache, content_key
 from .executor import Failure, InProcess, Task
 from .groupwise import consistent_stages, trusted_vertices
 from .lmh import LocalHarmonics
@@ -176,16 +177,28 @@ def refine_collection(
             shape_diag.append(info)
         timings["lmh"] = time.perf_counter() - t
 
-    embeddings, global_cclb, local_cclb = {}, None, None
+    embeddings, global_cclb, local_cclb, groupwise_status = {}, None, None, None
     mass_0 = members[0].spectrum.mass
     roi_share = float(mass_0[roi_0].sum() / mass_0.sum())
     if last_stage != "pairwise":
         t = time.perf_counter()
         report(0.9, "consistent refinement")
         parts_in = [parts[i] for i in order]
-        embeddings, global_cclb, local_cclb = consistent_stages(members, refined, local, parts_in, settings,
-                                                                last_stage, roi_share, warnings, covered,
-                                                                lambda f, m: report(0.9 + 0.1 * f, m))
+        disk = _disk_cache(cache) if initial_maps is None else None
+        key = None if disk is None else _groupwise_key(members, names_in, parts_in, pair_landmarks, settings)
+        held = None if key is None else disk.load(key)
+        stages = consistent_stages(members, refined, local, parts_in, settings, last_stage, roi_share, warnings,
+                                   covered, lambda f, m: report(0.9 + 0.1 * f, m),
+                                   None if held is None else [held[f"Y_{i}"] for i in range(n)])
+        embeddings, local_cclb = stages.embeddings, stages.local_cclb
+        if held is None:
+            global_cclb = _cclb_diagnostics(stages.cclb)
+            if key is not None:
+                disk.store(key, {"cclb": np.array(json.dumps(global_cclb)),
+                                 **{f"Y_{i}": y for i, y in enumerate(stages.global_latent)}})
+        else:
+            global_cclb = json.loads(str(held["cclb"]))
+        groupwise_status = "computed" if held is None else "cached"
         timings["cclb"] = time.perf_counter() - t
     # partial: the part vertices whose near-exact pairwise image the groupwise stages keep (core.groupwise)
     trusted = [None] * n
@@ -202,11 +215,12 @@ def refine_collection(
         "warnings": warnings,
         "failed": {names[i]: reason for i, reason in failed.items()},
         "shapes": shape_diag,
-        "global_cclb": None if global_cclb is None else _cclb_diagnostics(global_cclb),
+        "global_cclb": global_cclb,
         "local_cclb": None if local_cclb is None else _cclb_diagnostics(local_cclb),
         "settings": settings.as_dict(),
         "last_stage": last_stage,
         "pairwise_edges": [{"shapes": [a, b], **e} for (a, b), e in sorted(edge_info.items())],
+        "groupwise_stage": groupwise_status,
     }
     return CollectionResult(
         names=names,
@@ -289,6 +303,20 @@ def _clean_landmarks(landmarks, cleans, names, parts: list[bool], given_maps: bo
                                  f"{len(cleans[x].from_user)})")
         out[(i, 0)] = (cleans[i].from_user[ids_i], cleans[0].from_user[ids_0])
     return out
+
+
+# the settings only the roi stage reads: a rerun that changes them (or the ROI) reuses the groupwise stage
+_ROI_SETTINGS = ("roi_", "lmh_", "latent_beta", "partial_trust_tol")
+_GROUPWISE_CACHE_VERSION = "groupwise-1"
+
+
+def _groupwise_key(members, names, parts, landmarks, settings: Settings) -> str:
+    """What the groupwise stage's latent bases depend on: the refined shapes, their kinds, the landmarks and every
+    setting but the roi stage's (the pairwise maps follow from these)."""
+    relevant = {k: v for k, v in settings.as_dict().items() if not k.startswith(_ROI_SETTINGS)}
+    meshes = [x for m in members for x in (m.vertices, m.faces)]
+    return content_key(_GROUPWISE_CACHE_VERSION, *names, *meshes, parts, sorted(relevant.items()),
+                       *(x for key in sorted(landmarks) for x in (key, *landmarks[key])))
 
 
 def _disk_cache(cache) -> DiskCache | None:

@@ -153,17 +153,34 @@ def _image_map(emb_i: np.ndarray, emb_j: np.ndarray, allowed: np.ndarray | None)
     return ids[nearest_neighbors(emb_j[ids], emb_i)]
 
 
+@dataclass(frozen=True)
+class Stages:
+    """Result of :func:`consistent_stages`.
+
+    embeddings : {stage: per shape the (N_i, d) latent embedding its dense vertex maps are read from};
+    global_latent : per shape the groupwise stage's (k, m) latent basis Y_i (ROI-independent: what a rerun with
+    another ROI may reuse); cclb : the groupwise stage's last CCLB, None when global_latent was given;
+    local_cclb : the roi stage's last localized CCLB, or None.
+    """
+
+    embeddings: dict
+    global_latent: list
+    cclb: CCLB | None
+    local_cclb: CCLB | None
+
+
 def consistent_stages(members, refined, local, parts, settings: Settings, last_stage: str, roi_share: float,
-                      warnings: list, covered: dict | None = None, report=None) -> tuple[dict, CCLB, CCLB | None]:
+                      warnings: list, covered: dict | None = None, report=None, global_latent: list | None = None
+                      ) -> Stages:
     """The groupwise stage (global harmonics) and, with last_stage "roi", the roi stage (global and localized).
 
     members : the refined shapes (core.network.Member, shape 0 the reference); refined : their EdgeMaps; parts :
     per shape, whether it may be a partial scan (a collection with one is run as a partial collection);
     local : per shape its LocalHarmonics or None (no ROI on it); roi_share : the ROI's share of the reference's
     area; covered : in a partial collection {i: (N_0,) bool} the reference vertices part i covers (its edge
-    i -> 0 takes images there only). Returns ({stage: per shape the (N_i, d) latent embedding its dense vertex
-    maps are read from}, the groupwise stage's last CCLB, the roi stage's last localized CCLB or None).
-    report : optional callable(fraction of this step in [0, 1], message), called after every basis size.
+    i -> 0 takes images there only). report : optional callable(fraction of this step in [0, 1], message), called
+    after every basis size. global_latent : the groupwise stage's latent bases of an earlier run on the same
+    shapes, pairwise maps and settings (Stages.global_latent): that stage is then not run again.
     """
     k_final = settings.consistent_k
     partial = any(parts)
@@ -177,7 +194,7 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
     start = {(i, j): refined.on((i, j), samples[i]) for i, j in network}
     # the roi stage's sizes follow the groupwise stage's in the progress fraction
     roi_sizes = schedule(k_final if partial else min(settings.roi_k_init, k_final), k_final, settings.cclb_step)
-    steps = len(sizes) + (len(roi_sizes) if last_stage == "roi" else 0)
+    steps = (len(sizes) if global_latent is None else 0) + (len(roi_sizes) if last_stage == "roi" else 0)
     done = [0]
 
     def step(k: int, stage: str) -> None:
@@ -185,17 +202,20 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
         if report is not None:
             report(done[0] / steps, f"{stage} stage, basis size {k}")
 
-    run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
-                             weights=settings.cycle_weights, targets=_targets(network, covered),
-                             progress=lambda k: step(k, "groupwise"))
-    embeddings = {"groupwise": [e @ y for e, y in zip(evecs, run.Y, strict=True)]}
+    cclb = None
+    if global_latent is None:
+        run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
+                                 weights=settings.cycle_weights, targets=_targets(network, covered),
+                                 progress=lambda k: step(k, "groupwise"))
+        global_latent, cclb = run.Y, run.cclb
+    embeddings = {"groupwise": [e @ y for e, y in zip(evecs, global_latent, strict=True)]}
     if last_stage != "roi":
-        return embeddings, run.cclb, None
+        return Stages(embeddings, global_latent, cclb, None)
     with_roi = _local_network(local, network)
     if len(with_roi) < 2:
         warnings.append("fewer than two shapes hold the ROI: the 'roi' stage equals 'groupwise'")
         embeddings["roi"] = embeddings["groupwise"]
-        return embeddings, run.cclb, None
+        return Stages(embeddings, global_latent, cclb, None)
     basis, samples_roi = _local_basis(members, local, with_roi, samples, settings)
     # the roi stage starts again from the pairwise maps, at a larger first size than the groupwise stage: the
     # restart from a coarse size corrects gross errors but blurs fine matches the pairwise maps hold (cats: 55 %
@@ -214,7 +234,7 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
                    beta * (basis.evecs[i] @ roi_run.Z[i] if i in basis.evecs else np.zeros((len(e), basis.m)))])
         for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))
     ]
-    return embeddings, run.cclb, roi_run.local_cclb
+    return Stages(embeddings, global_latent, cclb, roi_run.local_cclb)
 
 
 def _targets(network, covered: dict | None) -> dict | None:
@@ -277,4 +297,5 @@ def _samples(vertices: np.ndarray, settings: Settings) -> np.ndarray:
     return np.arange(len(vertices)) if picked is None else np.sort(picked)
 
 
-__all__ = ["ConsistentMaps", "LocalBasis", "consistent_stages", "consistent_zoomout", "schedule", "trusted_vertices"]
+__all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "schedule",
+           "trusted_vertices"]

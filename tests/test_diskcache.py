@@ -66,7 +66,10 @@ def test_a_run_with_another_roi_reads_every_edge_and_gives_the_maps_of_a_fresh_r
     again = refine_collection(shapes, roi_b, settings=FAST, cache=tmp_path)
     edges = again.diagnostics["pairwise_edges"]
     assert len(edges) == len(first.diagnostics["pairwise_edges"]) and {e["status"] for e in edges} == {"cached"}
+    assert (first.diagnostics["groupwise_stage"], again.diagnostics["groupwise_stage"]) == ("computed", "cached")
     fresh = refine_collection(shapes, roi_b, settings=FAST)
+    assert fresh.diagnostics["groupwise_stage"] == "computed"
+    assert again.diagnostics["global_cclb"] == fresh.diagnostics["global_cclb"]
     cached_maps, fresh_maps = _maps(again, len(shapes)), _maps(fresh, len(shapes))
     assert all(np.array_equal(cached_maps[key], fresh_maps[key]) for key in fresh_maps)
     assert not np.array_equal(again.roi_mask(1), first.roi_mask(1))  # the other ROI did change the run
@@ -76,8 +79,11 @@ def test_a_changed_mesh_or_pairwise_setting_misses_the_cache(collection, tmp_pat
     shapes, (roi, _) = collection
     refine_collection(shapes, roi, settings=FAST, cache=tmp_path)
     later_only = Settings(**{**FAST.as_dict(), "fspm": FAST.fspm, "lmh_m": 3, "latent_beta": 2.0})
-    statuses = refine_collection(shapes, roi, settings=later_only, cache=tmp_path).diagnostics["pairwise_edges"]
-    assert {e["status"] for e in statuses} == {"cached"}
+    later = refine_collection(shapes, roi, settings=later_only, cache=tmp_path).diagnostics
+    assert {e["status"] for e in later["pairwise_edges"]} == {"cached"} and later["groupwise_stage"] == "cached"
+    groupwise_only = Settings(**{**FAST.as_dict(), "fspm": FAST.fspm, "cclb_m": 12})
+    changed = refine_collection(shapes, roi, settings=groupwise_only, cache=tmp_path).diagnostics
+    assert {e["status"] for e in changed["pairwise_edges"]} == {"cached"} and changed["groupwise_stage"] == "computed"
     other_k = Settings(**{**FAST.as_dict(), "fspm": FAST.fspm, "zoomout_k_final": 28})
     statuses = refine_collection(shapes, roi, settings=other_k, cache=tmp_path).diagnostics["pairwise_edges"]
     assert {e["status"] for e in statuses} == {"computed"}
@@ -85,3 +91,4 @@ def test_a_changed_mesh_or_pairwise_setting_misses_the_cache(collection, tmp_pat
     statuses = {tuple(e["shapes"]): e["status"]
                 for e in refine_collection(moved, roi, settings=FAST, cache=tmp_path).diagnostics["pairwise_edges"]}
     assert statuses[(1, 0)] == "cached" and statuses[(2, 0)] == statuses[(2, 1)] == "computed"
+    assert refine_collection(moved, roi, settings=FAST, cache=tmp_path).diagnostics["groupwise_stage"] == "cached"
