@@ -11,7 +11,9 @@ ever, and the scale is reported (``diagnostics["scale"]``). Spectra are unit-are
 eigenvalues are compared in N's units after rescaling M's by the area ratio (core.fspm.spectrum_in_full_units,
 with M's area in N's units). :func:`map_confidence` scores a finished part -> full map without any truth: the
 share of farthest-point samples of the part whose geodesic distances to the other samples the map keeps (up to
-one scale); :func:`confidence_verdict` turns it into "ok", "suspect" or "failed" with the reason.
+one scale); :func:`confidence_verdict` turns it into "ok", "suspect" or "failed" with the reason. Before any match,
+:func:`detect_partial` tells from the meshes alone whether a target looks like a part of its reference (the
+boundary a cut adds, scale-free), so a collection can mark its partial scans itself.
 The default refinement of match_partial is extrinsic (core.align: rigid alignment from putative matches,
 smooth deformation, nearest vertices); ``Settings.partial_refine="spectral"`` runs
 seed paper Algorithm 1 instead, with the dossier's reading of its k_N update (§10, §20.1): a partial
@@ -33,7 +35,7 @@ from scipy.spatial import cKDTree
 from .align import deform_part, geodesic_correction, icp_rigid, ransac_rigid, refine_similarity
 from .fspm import descriptor_nn_map, estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
-from .mesh import clean_mesh, p2p_from_user
+from .mesh import clean_mesh, face_areas, p2p_from_user
 from .pairmaps import PairMaps, maps_to_user, prepare_shape
 from .sampling import farthest_point_sampling
 from .settings import Settings
@@ -460,6 +462,94 @@ def confidence_verdict(info: dict, settings: Settings, name: str = "part") -> tu
         return "suspect", (f"{name}: doubtful match: only {share} (below "
                            f"{100 * settings.partial_suspect_confidence:.0f} %); check it")
     return "ok", ""
+
+
+# a target is taken for a partial scan when its boundary exceeds the reference's by this many sqrt(area): a plane cut
+# of a generated partial scan adds at least 0.89 (core.synthetic, 48 scans), a half of Suzanne 2.5; full copies,
+# remeshed and posed, differ from their reference by under 0.01, and a cap of 2 % of a sphere's area adds 0.5
+DETECT_BOUNDARY_EXCESS = 0.5
+# with a known unit (Settings.partial_scale), a target covering this share of the reference's area is partial; below
+# the lower bound (Settings.partial_scale_min_area's default) the area says that the unit does not fit the target
+DETECT_AREA_SHARE = (0.05, 0.9)
+
+
+@dataclass(frozen=True)
+class BoundaryFigures:
+    """A mesh's total area and the length of its boundary (edges of one triangle), in the mesh's own units.
+
+    ratio = boundary / sqrt(area) is scale-free: a scan in other units has the same ratio as in the reference's."""
+
+    area: float
+    boundary: float
+
+    @property
+    def ratio(self) -> float:
+        return self.boundary / math.sqrt(self.area) if self.area > 0 else 0.0
+
+
+def boundary_figures(vertices: np.ndarray, faces: np.ndarray, *, clean: bool = True) -> BoundaryFigures:
+    """The BoundaryFigures of the mesh (vertices (N, 3), faces (F, 3)); with ``clean``, of its clean copy
+    (core.mesh.clean_mesh: welded, the largest piece), as the matching sees it: an extra island (Suzanne's eyes)
+    would add its own boundary and area. MeshError when the mesh cannot be used."""
+    if clean:
+        mesh = clean_mesh(vertices, faces)
+        vertices, faces = mesh.vertices, mesh.faces
+    V, F = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    boundary = unique[counts == 1]
+    length = float(np.linalg.norm(V[boundary[:, 0]] - V[boundary[:, 1]], axis=1).sum())
+    return BoundaryFigures(area=float(face_areas(V, F).sum()), boundary=length)
+
+
+@dataclass(frozen=True)
+class PartialDetection:
+    """Whether a target looks like a partial scan of its reference, and the figures that say so.
+
+    boundary_ratio, reference_ratio: boundary / sqrt(area) of the target and of the reference (BoundaryFigures.ratio);
+    excess: their difference, what a cut or a hole adds (scale-free); area_share: the target's area against the
+    reference's in the reference's units, when the target's unit is known (else None: a scan in mm has a million
+    times the area); reason: one sentence for the user, naming the target."""
+
+    partial: bool
+    boundary_ratio: float
+    reference_ratio: float
+    area_share: float | None
+    reason: str
+
+    @property
+    def excess(self) -> float:
+        return self.boundary_ratio - self.reference_ratio
+
+    def as_dict(self) -> dict:
+        return {**dataclasses.asdict(self), "excess": self.excess}
+
+
+def detect_partial(target, reference, *, scale: float | None = None, name: str = "target") -> PartialDetection:
+    """Decide from the meshes alone whether `target` looks like a partial scan of `reference`, in any unit.
+
+    target, reference: (vertices, faces) or their boundary_figures. A cut or a hole adds boundary, so the target is
+    partial when its boundary / sqrt(area) exceeds the reference's by DETECT_BOUNDARY_EXCESS (the reference's own
+    boundaries, eye sockets or an open neck, are in both). scale: the target's length unit per reference unit when
+    it is known (Settings.partial_scale); then a target whose area is a share of the reference's within
+    DETECT_AREA_SHARE is partial too (a scan whose holes were filled). A partial scan closed by hole filling in an
+    unknown unit looks full.
+    """
+    figures_t = target if isinstance(target, BoundaryFigures) else boundary_figures(*target)
+    figures_r = reference if isinstance(reference, BoundaryFigures) else boundary_figures(*reference)
+    area_share = figures_t.area / (scale * scale) / figures_r.area if scale else None
+    excess = figures_t.ratio - figures_r.ratio
+    by_boundary = excess > DETECT_BOUNDARY_EXCESS
+    by_area = area_share is not None and DETECT_AREA_SHARE[0] <= area_share < DETECT_AREA_SHARE[1]
+    boundary = (f"its boundary is {figures_t.ratio:.2f} x sqrt(area) against the reference's {figures_r.ratio:.2f}")
+    area = f"; it covers {100 * area_share:.0f} % of the reference's area" if area_share is not None else ""
+    if by_boundary:
+        reason = f"{name}: looks like a partial scan: {boundary} (a cut or holes){area}"
+    elif by_area:
+        reason = f"{name}: looks like a partial scan: it covers only {100 * area_share:.0f} % of the reference's area"
+    else:
+        reason = f"{name}: looks like a full shape: {boundary}{area}"
+    return PartialDetection(bool(by_boundary or by_area), figures_t.ratio, figures_r.ratio, area_share, reason)
 
 
 def covered_vertices(

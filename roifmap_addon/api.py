@@ -11,9 +11,10 @@ every ROI is transferred in one run sharing the pairwise stage; the first writes
 '<output>.<name>'), transfer_attribute (transfer.py: carry any vertex group, point attribute or face data of the
 reference through the refined maps, interpolated through the point maps, Replace / Add / Max / Mix), export_maps,
 load_maps and loaded_maps (maps_io.py: the command line's maps.npz, out and in, to drive transfer_attribute),
-clear_results and last_result (writing.py), show_colormap (with view_state, restore_view and showing, which put
-back what it changed) and contact_sheet (qa.py); the outputs' names and the core's settings in options.py,
-RoifmapError and the reports in report.py.
+clear_results, last_result and is_stale (writing.py: whether a target's mesh changed since its run),
+show_colormap (with view_state, restore_view and showing, which put back what it changed) and contact_sheet
+(qa.py); the outputs' names and the core's settings in options.py, RoifmapError and the reports in report.py.
+Each target is matched as a full shape or a partial scan: prepare's `partial` sets it, or detects it from the mesh.
 
 This module only gathers those names, so that ``from roifmap_addon import api`` is the one import scripts need.
 Objects are named in every message. A Job holds names and session ids, never Blender objects, so it stays
@@ -48,7 +49,7 @@ from .roi import (
 )
 from .solver import CANCEL_GRACE_S, ROOT_PACKAGE, WorkerRun, cache_dir, solve
 from .transfer import transfer_attribute
-from .writing import RunResult, apply, clear_results, last_result
+from .writing import RunResult, apply, clear_results, is_stale, last_result
 
 __all__ = [
     "CANCEL_GRACE_S",
@@ -74,6 +75,7 @@ __all__ = [
     "contact_sheet",
     "export_maps",
     "forget_loaded_maps",
+    "is_stale",
     "load_maps",
     "loaded_maps",
     "core",  # the core package (core.Cancelled, core.Settings) for scripts that have only api
@@ -99,12 +101,18 @@ __all__ = [
 
 
 def refine_and_transfer(
-    reference, targets, *, settings=None, partial: bool = False, outputs: OutputOptions | None = None, progress=None
+    reference, targets, *, settings=None, partial=None, outputs: OutputOptions | None = None, progress=None
 ) -> RunReport:
     """Refine the correspondences of `reference` and `targets` (mesh objects) around each of the reference's stored
     ROIs (roi_names; they share the pairwise stage) and write the outputs (OutputOptions) on every shape. Blocking.
-    settings: None, a dict of core.Settings overrides, or a core.Settings. progress(fraction, message) may raise
-    core.Cancelled to stop (nothing is written, the exception propagates)."""
+    settings: None, a dict of core.Settings overrides, or a core.Settings.
+    partial: which targets are partial scans (holes, cut-offs, in any length unit): None (default) detects each from
+    its mesh against the reference's (core.partial.detect_partial: the boundary a cut adds); True or False for
+    every target; one value per target, in order; or {target name: value}, the others detected. A value is True,
+    False, or None / "detect". The report and each run record say each target's kind and whether it was detected;
+    a target set to False that looks partial gets a warning. With OutputOptions.stage "auto" each target's outputs
+    follow the stage of its own kind (pairwise maps for a partial scan, the ROI stage for a full shape).
+    progress(fraction, message) may raise core.Cancelled to stop (nothing is written, the exception propagates)."""
     start = time.perf_counter()
     job = prepare(reference, targets, settings=settings, partial=partial, outputs=outputs)
     arrays = solve(job, progress)

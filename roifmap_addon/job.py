@@ -33,6 +33,10 @@ class Job:
     shapes : (vertices (N_i, 3) world space, triangles (T_i, 3)) per shape
     roi_triangles : (R,) triangle ids on the reference; roi_vertices : (N_0,) bool, vertices of the ROI faces
     reference_colors : (N_0, 4) float32, the colormap the targets receive
+    partial : per shape, whether it is matched as a partial scan (False for the reference); partial_source per shape:
+              "reference", "set" (by the caller or the target list) or "detected" (core.partial.detect_partial);
+              partial_detection : target name -> detect_partial's figures and reason (PartialDetection.as_dict),
+              for every target, also those whose kind was set
     failed : targets left out before the run, name -> reason (their data are untouched, unless they share the
              mesh of a shape that is refined)
     cleaned : shape name -> the core's notes on what it cleans on that mesh before matching (core.mesh.clean_mesh);
@@ -48,14 +52,24 @@ class Job:
     roi_vertices: np.ndarray
     reference_colors: np.ndarray
     settings: object
-    partial: bool
+    partial: list[bool]
     outputs: OutputOptions
+    partial_source: list[str] = field(default_factory=list)
+    partial_detection: dict[str, dict] = field(default_factory=dict)
     failed: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     cleaned: dict[str, list[str]] = field(default_factory=dict)
     reference_triangle_face: np.ndarray | None = None  # (T_0,) the polygon of each reference triangle
     roi_name: str = roi.DEFAULT_ROI
     extra_rois: list[ExtraRoi] = field(default_factory=list)
+
+    def stage(self, i: int) -> str:
+        """The stage whose maps the outputs of shape i follow (OutputOptions.resolved_stage of its own kind)."""
+        return self.outputs.resolved_stage(self.partial[i])
+
+    @property
+    def stages(self) -> list[str]:
+        return [self.stage(i) for i in range(len(self.names))]
 
 
 def clashes(obj, outputs: OutputOptions) -> list[str]:
@@ -64,8 +78,12 @@ def clashes(obj, outputs: OutputOptions) -> list[str]:
     return [reason for reason in found if reason]
 
 
-def prepare(reference, targets, *, settings=None, partial: bool = False, outputs: OutputOptions | None = None) -> Job:
+def prepare(reference, targets, *, settings=None, partial=None, outputs: OutputOptions | None = None) -> Job:
     """Check the input and read the geometry; changes nothing. RoifmapError on bad input.
+
+    partial: which targets are partial scans: None (detect each: core.partial.detect_partial, from the meshes), one
+    bool for all, one value per target, or {target name: value} (the others detected); a value is True, False, or
+    None / "detect". A target set to full that looks partial is warned about, with the fix.
 
     The geometry is each object's base mesh (Edit Mode changes included), never the modifier result: the outputs
     live on the base mesh's vertices; the report says when modifiers change the vertex count or move the vertices.
@@ -93,6 +111,7 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
         if obj.name in seen:
             raise RoifmapError(f"{obj.name} is listed twice among the targets")
         seen.add(obj.name)
+    choice = _partial_choices(targets, partial)
     for obj in [reference, *targets]:
         if obj.mode == "EDIT":  # Edit Mode changes reach the mesh only when flushed (notes §8.1)
             obj.update_from_editmode()
@@ -126,20 +145,35 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
     if not kept:
         raise RoifmapError("no target can be written: " + "; ".join(f"{n}: {r}" for n, r in failed.items()))
     shapes, tri_polys, cleaned = [], [], {}
+    kinds, sources, detections = [], [], {}
+    reference_figures = None
     for obj in [reference, *list(kept)]:
         vertices, triangles, tri_poly = mesh_io.mesh_arrays(obj)
         try:
-            notes = _cleaning_notes(obj.name, vertices, triangles, settings, partial and obj != reference)
+            clean = core.mesh.clean_mesh(vertices, triangles, obj.name)
+            figures = core.partial.boundary_figures(clean.vertices, clean.faces, clean=False)
+            if obj == reference:
+                reference_figures, part, source = figures, False, "reference"
+            else:
+                detection = core.partial.detect_partial(figures, reference_figures,
+                                                        scale=settings.partial_scale or None, name=obj.name)
+                part, source, warning = _kind(detection, choice[obj.name])
+            _check_eigenpairs(clean, vertices, triangles, settings, part)
         except core.MeshError as exc:
             if obj == reference:
                 raise RoifmapError(str(exc)) from exc
             failed[obj.name] = str(exc).removeprefix(f"{obj.name}: ")
             kept.remove(obj)
             continue
-        if notes:
-            cleaned[obj.name] = notes
+        if obj != reference:
+            detections[obj.name] = detection.as_dict()
+            warnings += [warning] if warning else []
+        if clean.notes:
+            cleaned[obj.name] = list(clean.notes)
         shapes.append((vertices, triangles))
         tri_polys.append(tri_poly)
+        kinds.append(part)
+        sources.append(source)
     if not kept:
         raise RoifmapError("no target can be refined: " + "; ".join(f"{n}: {r}" for n, r in failed.items()))
     listed = {reference.name, *(obj.name for obj in targets)}
@@ -159,7 +193,9 @@ def prepare(reference, targets, *, settings=None, partial: bool = False, outputs
         roi_vertices=roi_vertices,
         reference_colors=results.coordinate_colors(mesh_io.local_vertices(reference)),
         settings=settings,
-        partial=bool(partial),
+        partial=kinds,
+        partial_source=sources,
+        partial_detection=detections,
         outputs=outputs,
         failed=failed,
         warnings=warnings,
@@ -197,13 +233,50 @@ def _extra_rois(reference, tri_poly: np.ndarray, triangles: np.ndarray, n_vertic
     return out
 
 
-def _cleaning_notes(name: str, vertices: np.ndarray, triangles: np.ndarray, settings, part: bool) -> list[str]:
-    """What the core will clean on this shape before matching (core.mesh.clean_mesh, with the eigenpair count
-    core.refine_collection asks for): its notes, each starting with `name`; MeshError when the core cannot use
-    the mesh at all. The mesh itself is never changed: the core matches a cleaned copy and every vertex of the
-    mesh gets results (a dropped vertex those of its nearest kept vertex)."""
+def _partial_choices(targets: list, partial) -> dict[str, bool | None]:
+    """Target name -> True (partial), False (full) or None (detect), from prepare's `partial` argument."""
+    names = [obj.name for obj in targets]
+    if partial is None or isinstance(partial, bool):
+        values = dict.fromkeys(names, partial)
+    elif isinstance(partial, dict):
+        if unknown := [name for name in partial if name not in names]:
+            raise RoifmapError(f"partial names {', '.join(map(str, unknown))}, which is not a target")
+        values = {name: partial.get(name) for name in names}
+    else:
+        partial = list(partial)
+        if len(partial) != len(names):
+            raise RoifmapError(f"partial takes one value per target ({len(names)}), got {len(partial)}")
+        values = dict(zip(names, partial, strict=True))
+    out = {}
+    for name, value in values.items():
+        if isinstance(value, str) and value.lower() == "detect":
+            value = None
+        if value is not None and not isinstance(value, bool):
+            raise RoifmapError(f"partial for {name} must be True, False or 'detect', got {value!r}")
+        out[name] = value
+    return out
+
+
+def _kind(detection, choice: bool | None) -> tuple[bool, str, str]:
+    """(partial, "set" or "detected", warning or "") of a target from its choice (None: detect) and its
+    `detection` (core.partial.PartialDetection): a target set to full that looks partial is warned about, with
+    the fix."""
+    if choice is None:
+        return detection.partial, "detected", ""
+    if detection.partial and not choice:
+        return choice, "set", (f"{detection.reason}, but it is set to Full: set it to Partial or Detect, or its "
+                               "full-shape match may carry the ROI to the wrong places")
+    return choice, "set", ""
+
+
+def _check_eigenpairs(clean, vertices: np.ndarray, triangles: np.ndarray, settings, part: bool) -> None:
+    """MeshError, with the core's message, when the clean shape has too few vertices for the eigenpairs
+    core.refine_collection computes on a shape of its kind. The mesh itself is never changed: the core matches a
+    cleaned copy (`clean`, core.mesh.clean_mesh) and every vertex of the mesh gets results (a dropped vertex those
+    of its nearest kept vertex)."""
     n_eigs = max(settings.partial_part_eigs if part else settings.n_eigs, settings.n_eigs)
-    return list(core.mesh.clean_mesh(vertices, triangles, name, n_eigs).notes)
+    if n_eigs >= len(clean.vertices):  # the kind is known only after cleaning: ask again for the core's refusal
+        core.mesh.clean_mesh(vertices, triangles, clean.name, n_eigs)
 
 
 def _mesh_warnings(obj, listed: set[str]) -> list[str]:

@@ -88,7 +88,7 @@ def export_maps(path: str, result: writing.RunResult | None = None) -> str:
         raise RoifmapError("no run in this session to export: press Refine and transfer first")
     arrays, path = run.arrays, _file_path(path)
     out: dict[str, np.ndarray] = {"names": np.array(run.names, dtype=str)}
-    point_stage = str(arrays["point_stage"]) if "point_stage" in arrays else None
+    point_stages = [str(stage) for stage in arrays["point_stages"]] if "point_stages" in arrays else None
     for i in range(len(run.names)):
         for stage in STAGES:
             if i > 0 and f"map_i0_{stage}_{i}" in arrays:
@@ -97,9 +97,10 @@ def export_maps(path: str, result: writing.RunResult | None = None) -> str:
         for key in ("roi_mask", "roi_function", "covered"):
             if f"{key}_{i}" in arrays:
                 out[f"{key}_{i}"] = arrays[f"{key}_{i}"]
-        if point_stage and i > 0 and f"point_face_{i}" in arrays and f"{point_stage}_{i}_0" in out:
-            out[f"pointface_{point_stage}_{i}_0"] = np.asarray(arrays[f"point_face_{i}"], dtype=np.int64)
-            out[f"pointbary_{point_stage}_{i}_0"] = np.asarray(arrays[f"point_bary_{i}"], dtype=np.float64)
+        stage = point_stages[i] if point_stages else None  # each target's point map is of its own stage
+        if stage and i > 0 and f"point_face_{i}" in arrays and f"{stage}_{i}_0" in out:
+            out[f"pointface_{stage}_{i}_0"] = np.asarray(arrays[f"point_face_{i}"], dtype=np.int64)
+            out[f"pointbary_{stage}_{i}_0"] = np.asarray(arrays[f"point_bary_{i}"], dtype=np.float64)
     if run.reference_triangles is not None:
         out["triangles_0"] = np.asarray(run.reference_triangles, dtype=np.int64)
         if run.reference_triangle_face is not None:

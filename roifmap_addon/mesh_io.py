@@ -16,6 +16,7 @@ indexed on the base mesh's vertices, and modifiers such as Subdivision change th
 from __future__ import annotations
 
 import json
+import zlib
 from contextlib import contextmanager
 
 import bmesh
@@ -83,6 +84,19 @@ def local_vertices(obj) -> np.ndarray:
     co = np.empty(3 * len(obj.data.vertices), dtype=np.float32)
     obj.data.vertices.foreach_get("co", co)
     return co.reshape(-1, 3).astype(np.float64)
+
+
+def mesh_fingerprint(obj) -> dict:
+    """What identifies the geometry of `obj`'s base mesh as last flushed (Edit Mode changes count once they reach
+    the mesh): the vertex and polygon counts and a checksum of the local coordinates and the polygons' vertex ids.
+    Object space, so moving the object changes nothing; cheap enough for the panel to compare at every redraw."""
+    me = obj.data
+    co = np.empty(3 * len(me.vertices), dtype=np.float32)
+    me.vertices.foreach_get("co", co)
+    loops = np.empty(len(me.loops), dtype=np.int32)
+    me.loops.foreach_get("vertex_index", loops)
+    checksum = zlib.crc32(loops.tobytes(), zlib.crc32(co.tobytes()))
+    return {"vertices": len(me.vertices), "polygons": len(me.polygons), "crc32": int(checksum)}
 
 
 def modifier_effect(obj) -> tuple[list[str], int, bool]:

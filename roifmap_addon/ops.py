@@ -392,7 +392,7 @@ class ROIFMAP_OT_refine_and_transfer(bpy.types.Operator):
                 props.reference,
                 props.target_objects(),
                 settings=props.settings(),
-                partial=props.partial,
+                partial=props.target_partial(),
                 outputs=props.outputs(),
                 progress=_blocking_progress,
             )
@@ -419,7 +419,7 @@ class ROIFMAP_OT_refine_and_transfer(bpy.types.Operator):
                 props.reference,
                 props.target_objects(),
                 settings=props.settings(),
-                partial=props.partial,
+                partial=props.target_partial(),
                 outputs=props.outputs(),
             )
         except api.RoifmapError as exc:

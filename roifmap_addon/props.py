@@ -1,11 +1,12 @@
 """Blender properties of roifmap: the scene's run setup, the window manager's job state, the preferences.
 
-``Scene.roifmap`` (saved with the file, undoable): reference, targets, partial toggle, parameters (defaults read
-from core.Settings, the paper's values; plain words in the panel, the paper's symbols in the tooltips), output
-names and write mode. ``WindowManager.roifmap_state`` (not saved, not undone): progress of the running job, the
-last run's summary and warnings, and what Show Colormap replaced. The ROIs themselves live on the reference mesh:
-``Mesh.roifmap_rois`` lists their names (the panel's list; ``Mesh.roifmap_rois_index`` the highlighted one), their
-faces are face attributes (roi.py, mesh_io.roi_attribute), so undo and saving keep them with the mesh.
+``Scene.roifmap`` (saved with the file, undoable): reference, targets (each Full, Partial or Detect), parameters
+(defaults read from core.Settings, the paper's values; plain words in the panel, the paper's symbols in the
+tooltips), output names and write mode. ``WindowManager.roifmap_state`` (not saved, not undone): progress of the
+running job, the last run's summary and warnings, and what Show Colormap replaced. The ROIs themselves live on
+the reference mesh: ``Mesh.roifmap_rois`` lists their names (the panel's list; ``Mesh.roifmap_rois_index`` the
+highlighted one), their faces are face attributes (roi.py, mesh_io.roi_attribute), so undo and saving keep them with
+the mesh.
 """
 
 from __future__ import annotations
@@ -57,6 +58,22 @@ class ROIFMAP_PG_roi(bpy.types.PropertyGroup):
 
 class ROIFMAP_PG_target(bpy.types.PropertyGroup):
     object: PointerProperty(name="Object", type=bpy.types.Object, poll=_is_mesh)
+    partial: EnumProperty(
+        name="Kind",
+        items=(
+            ("DETECT", "Detect", "Tell from the mesh: a target with much more boundary than the reference (a cut, "
+             "holes) is matched as a partial scan, in any length unit"),
+            ("FULL", "Full", "A whole copy of the reference's subject (posed, remeshed, in any unit)"),
+            ("PARTIAL", "Partial", "A partial scan of the reference's subject, in any length unit (its scale is "
+             "estimated; a scan that cannot be matched is reported failed, a doubtful one suspect)"),
+        ),
+        default="DETECT",
+        description="Whether this target is matched as a full shape or as a partial scan",
+    )
+
+    def partial_choice(self) -> bool | None:
+        """api.refine_and_transfer's partial value for this target: True, False, or None (detect)."""
+        return None if self.partial == "DETECT" else self.partial == "PARTIAL"
 
 
 class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
@@ -65,12 +82,6 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
     )
     targets: CollectionProperty(type=ROIFMAP_PG_target)
     targets_index: IntProperty(default=0)
-    partial: BoolProperty(
-        name="Partial scans",
-        default=False,
-        description="The targets are partial scans of the reference's subject, in any length unit (each scan's scale "
-        "is estimated; a scan that cannot be matched is reported failed, a doubtful one suspect)",
-    )
     roi_vertex_group: StringProperty(
         name="Vertex group", description="Vertex group of the reference to make the ROI from", search=_reference_groups
     )
@@ -246,6 +257,14 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
 
     def target_objects(self) -> list:
         return [t.object for t in self.targets]
+
+    def target_partial(self) -> list:
+        """Each target's kind, in the order of target_objects(): api.refine_and_transfer's per-target partial."""
+        return [t.partial_choice() for t in self.targets]
+
+    def may_be_partial(self) -> bool:
+        """Whether a run may match some target as a partial scan (one not set to Full)."""
+        return any(t.partial != "FULL" for t in self.targets)
 
     def settings(self):
         """core.Settings from the panel (api.RoifmapError if the combination is invalid)."""

@@ -21,8 +21,11 @@ def require_mesh(obj, role: str) -> None:
 @dataclass
 class TargetReport:
     """What happened to one shape: status 'written', 'suspect' (written, but the run doubts the match: reason says
-    why) or 'failed' (nothing written: reason says why). confidence: the core's data-free confidence of a partial
-    scan's map (core.partial.map_confidence; None for full shapes)."""
+    why) or 'failed' (nothing written: reason says why); the target list later shows 'stale' for a shape whose mesh
+    changed since (writing.is_stale). confidence: the core's data-free confidence of a partial scan's map
+    (core.partial.map_confidence; None for full shapes). partial: whether the shape was matched as a partial scan
+    (None: left out before the run), partial_source how that was decided: "set" (the caller, the target list),
+    "detected" (core.partial.detect_partial) or "reference"."""
 
     name: str
     status: str
@@ -32,6 +35,8 @@ class TargetReport:
     roi_vertices: int = 0
     warnings: list[str] = field(default_factory=list)
     confidence: float | None = None
+    partial: bool | None = None
+    partial_source: str = ""
 
 
 @dataclass

@@ -55,10 +55,10 @@ def solve(job: Job, progress=None) -> dict:
             settings=job.settings,
             names=job.names,
             progress=progress,
-            point_stage=job.outputs.resolved_stage(job.partial),
+            point_stages=job.stages,
             cache_dir=folder,
             extra_rois=[(r.name, r.triangles) for r in job.extra_rois],
-            extra_stage=job.outputs.resolved_stage(job.partial),
+            extra_stages=job.stages,
         )
     except core.Cancelled:
         raise
@@ -95,9 +95,9 @@ class WorkerRun:
             "partial": job.partial,
             "names": job.names,
             "settings": worker.settings_to_dict(job.settings),
-            "point_stage": job.outputs.resolved_stage(job.partial),
+            "point_stages": job.stages,
             "extra_rois": [r.name for r in job.extra_rois],
-            "extra_stage": job.outputs.resolved_stage(job.partial),
+            "extra_stages": job.stages,
         }
         with open(os.path.join(self.dir, worker.JOB_FILE), "w", encoding="utf-8") as fh:
             json.dump(spec, fh)

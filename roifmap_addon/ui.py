@@ -7,36 +7,61 @@ import textwrap
 
 import bpy
 
-from . import api, mesh_io
+from . import api, mesh_io, writing
 
 MAX_WARNINGS = 8  # the panel shows the first few warnings of the last run; the Info log has them all
 
 
-STATUS_ICONS = {"written": "CHECKMARK", "suspect": "ERROR", "failed": "CANCEL"}
+STATUS_ICONS = {"written": "CHECKMARK", "suspect": "ERROR", "failed": "CANCEL", "stale": "TIME"}
+
+
+def _record(obj) -> dict | None:
+    try:
+        return writing.read_run_record(obj)
+    except ValueError:
+        return None
 
 
 def target_status(context, obj) -> str:
-    """The last run's status of `obj` ("written", "suspect", "failed"), else that of the run record on it, else ""."""
+    """The last run's status of `obj` ("written", "suspect", "failed"), else that of the run record on it, else "";
+    "stale" instead of written or suspect when its mesh changed since that run (api.is_stale)."""
     raw = context.window_manager.roifmap_state.last_statuses
     try:
         status = json.loads(raw).get(obj.name, "") if raw else ""
     except ValueError:
         status = ""
-    if not status and isinstance(obj.get(mesh_io.RUN_KEY), str):
-        try:
-            status = json.loads(obj[mesh_io.RUN_KEY]).get("status", "written")
-        except ValueError:
-            status = "written"
+    record = _record(obj)
+    if not status and record is not None:
+        status = record.get("status", "written")
+    if status in ("written", "suspect") and record is not None and api.is_stale(obj):
+        return "stale"
     return status
 
 
+def target_kind(item, reference) -> str:
+    """How the target list names a target's kind: "Full", "Partial", or "Detect" with what its last run against
+    `reference` detected, e.g. "Detect (partial)"."""
+    label = item.bl_rna.properties["partial"].enum_items[item.partial].name
+    record = _record(item.object) if item.partial == "DETECT" and item.object is not None else None
+    if record is None or reference is None or record.get("reference") != reference.name:
+        return label
+    detection = record.get("partial_detection") or {}
+    if "partial" not in detection:
+        return label
+    return f"{label} ({'partial' if detection['partial'] else 'full'})"
+
+
 class ROIFMAP_UL_targets(bpy.types.UIList):
+    """The targets, each with its kind (a menu: Detect, Full, Partial; Detect names what the last run found) and
+    the last run's status."""
+
     def draw_item(self, context, layout, _data, item, _icon, _active_data, _active_propname, _index):
         if item.object is None:
             layout.label(text="(removed)", icon="ERROR")
             return
         status = target_status(context, item.object)
         layout.prop(item, "object", text="", emboss=False, icon="MESH_DATA")
+        layout.prop_menu_enum(item, "partial", text=target_kind(item, context.scene.roifmap.reference))
         layout.label(text=status, icon=STATUS_ICONS.get(status, "BLANK1"))
 
 
@@ -129,7 +154,6 @@ class ROIFMAP_PT_main(_Panel, bpy.types.Panel):
         col.operator("roifmap.target_add_selected", text="", icon="ADD")
         col.operator("roifmap.target_remove", text="", icon="REMOVE")
         col.operator("roifmap.target_clear", text="", icon="X")
-        layout.prop(props, "partial")
 
         if state.running:
             if hasattr(layout, "progress"):
@@ -156,7 +180,7 @@ class ROIFMAP_PT_parameters(_Panel, bpy.types.Panel):
         col.label(text="Pairwise maps")
         col.prop(props, "fit_k")
         col.prop(props, "zoomout_k_final")
-        if props.partial:
+        if props.may_be_partial():
             col.prop(props, "partial_refine")
             if props.partial_refine == "spectral":
                 col.prop(props, "partial_iters")

@@ -6,11 +6,12 @@ in-process for blocking runs, and the modal operator runs this file as a script 
 
 A job folder holds
   job.json     : sys_path (the parent's, for numpy, scipy and the extension's bundled wheels), core_dir,
-                 core_package (the package name core has in Blender), cache_dir (or null), partial, names,
-                 settings (see :func:`settings_to_dict`), point_stage (the stage of the point maps, or null)
+                 core_package (the package name core has in Blender), cache_dir (or null), partial (one bool per
+                 shape), names, settings (see :func:`settings_to_dict`), point_stages (the stage of each shape's
+                 point map, or null)
   input.npz    : vertices_<i> (N_i, 3) float64, triangles_<i> (T_i, 3) int64, roi_triangles (R,) int64, and
-                 roi_triangles_<k> for the ROIs after the first, named in job.json's extra_rois (their maps follow
-                 its extra_stage)
+                 roi_triangles_<k> for the ROIs after the first, named in job.json's extra_rois (each shape's maps
+                 follow its entry of extra_stages)
 The worker writes
   messages.jsonl : one JSON object per line: {"progress": f, "message": s} while it runs, then one
                    {"status": "done" | "cancelled" | "error", ...}
@@ -64,27 +65,31 @@ def _json_default(value):
     return str(value)
 
 
-def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progress=None, point_stage=None,
-          cache_dir=None, extra_rois=(), extra_stage: str = "roi") -> dict:
+def solve(core, shapes, roi_triangles, *, partial, settings, names, progress=None, point_stages=None,
+          cache_dir=None, extra_rois=(), extra_stages=None) -> dict:
     """Run core.refine_collection and flatten its result into the arrays the add-on writes.
 
     shapes : list of (vertices (N_i, 3) float64, triangles (T_i, 3) int64), shapes[0] the reference
     roi_triangles : (R,) int64 triangle ids on the reference
+    partial : one bool, or one per shape (refine_collection's `partial`: False for the reference)
     Returns {"map_i0_<stage>_<i>": (N_i,) ids on the reference, "map_0i_<stage>_<i>": (N_0,) ids on shape i,
     "roi_function_<i>": (N_i,) float, "roi_mask_<i>": (N_i,) bool, "covered_<i>": (N_0,) bool (partial only),
     "diagnostics": 0-d str (JSON; with "confidence": {name: core.partial.map_confidence of the written map, its
     "verdict" and "reason"} for the partial shapes)} for every shape i >= 1 and stage in STAGES; roi_* also for
     i = 0. A shape the core could not refine (in diagnostics["failed"] with the reason) has no arrays.
-    With `point_stage` (one of STAGES), also the precise point maps of that stage from every shape to the
-    reference (result.point_map(i, 0, point_stage); identity corners for i = 0): "point_face_<i>" (N_i,) ids of
-    the reference's triangles (shapes[0][1]), "point_bary_<i>" (N_i, 3) barycentric weights, and "point_stage".
+    With `point_stages` (one of STAGES per shape: the stage its outputs follow), also the precise point maps from
+    every shape to the reference at its own stage (result.point_map(i, 0, point_stages[i]); identity corners for
+    i = 0): "point_face_<i>" (N_i,) ids of the reference's triangles (shapes[0][1]), "point_bary_<i>" (N_i, 3)
+    barycentric weights, and "point_stages" (one str per shape). The confidence of a partial shape is that of
+    the map of its point stage (else of its pairwise map).
     progress(fraction, message) sees the core's run up to MAPS_FROM and then the vertex maps, which the
     core computes when they are asked for (a nearest-neighbour search each: minutes on 50k-vertex shapes).
     cache_dir : optional folder whose "pairwise" subfolder keeps the pairwise stage's edges by content, so that
     a run with another ROI reuses them (diagnostics["pairwise_edges"] says which were cached).
     extra_rois : (name, (R_k,) triangle ids) of more ROIs of the reference, each refined by its own
     core.refine_collection with the same pairwise cache (a temporary folder when `cache_dir` is None), so the
-    pairwise stage is computed once for all: "roi<k>_map_i0_<i>" (the vertex maps of `extra_stage`),
+    pairwise stage is computed once for all: "roi<k>_map_i0_<i>" (the vertex maps of shape i's entry of
+    `extra_stages`, default "roi"),
     "roi<k>_roi_function_<i>", "roi<k>_roi_mask_<i>" for k = 1, 2, ... and "roi<k>_diagnostics" (JSON).
     """
     report = progress or (lambda fraction, message: None)
@@ -93,7 +98,7 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
     with _pairwise_cache(cache_dir, bool(extra_rois)) as cache:
         out = _solve_first(core, shapes, roi_triangles, partial=partial, settings=settings, names=names,
                            progress=lambda fraction, message: report(share * fraction, message),
-                           point_stage=point_stage, cache=cache)
+                           point_stages=point_stages, cache=cache)
         for k, (name, triangles) in enumerate(extra_rois, start=1):
             start = share * (1.0 + EXTRA_SHARE * (k - 1))
 
@@ -101,7 +106,7 @@ def solve(core, shapes, roi_triangles, *, partial: bool, settings, names, progre
                 report(start + share * EXTRA_SHARE * fraction, f"ROI '{name}': {message}")
 
             out.update(_solve_extra(core, shapes, triangles, k, partial=partial, settings=settings, names=names,
-                                    progress=step, stage=extra_stage, cache=cache))
+                                    progress=step, stages=extra_stages or ["roi"] * len(shapes), cache=cache))
     report(1.0, "done")
     return out
 
@@ -122,7 +127,7 @@ def _pairwise_cache(cache_dir, shared: bool):
         yield None
 
 
-def _solve_first(core, shapes, roi_triangles, *, partial, settings, names, progress, point_stage, cache) -> dict:
+def _solve_first(core, shapes, roi_triangles, *, partial, settings, names, progress, point_stages, cache) -> dict:
     """The arrays of :func:`solve` for the first ROI (every stage's vertex maps, the point maps)."""
     report = progress
     result = core.refine_collection(
@@ -139,8 +144,8 @@ def _solve_first(core, shapes, roi_triangles, *, partial, settings, names, progr
         for stage in STAGES:
             out[f"map_i0_{stage}_{i}"] = np.asarray(result.vertex_map(i, 0, stage), dtype=np.int64)
             out[f"map_0i_{stage}_{i}"] = np.asarray(result.vertex_map(0, i, stage), dtype=np.int64)
-        if point_stage is not None:
-            faces, bary = result.point_map(i, 0, point_stage)
+        if point_stages is not None:
+            faces, bary = result.point_map(i, 0, point_stages[i])
             out[f"point_face_{i}"], out[f"point_bary_{i}"] = np.asarray(faces, np.int64), np.asarray(bary, np.float64)
         out[f"roi_function_{i}"] = np.asarray(result.roi_function(i), dtype=np.float64)
         out[f"roi_mask_{i}"] = np.asarray(result.roi_mask(i), dtype=bool)
@@ -148,12 +153,13 @@ def _solve_first(core, shapes, roi_triangles, *, partial, settings, names, progr
         if covered is not None:
             out[f"covered_{i}"] = np.asarray(covered, dtype=bool)
         if _is_partial(partial, i):
-            confidence[result.names[i]] = _confidence(core, shapes, i, out[f"map_i0_{point_stage or 'pairwise'}_{i}"],
-                                                      settings, result.names)
-    if point_stage is not None:
-        faces, bary = result.point_map(0, 0, point_stage)
+            stage = point_stages[i] if point_stages is not None else "pairwise"
+            confidence[result.names[i]] = _confidence(core, shapes, i, out[f"map_i0_{stage}_{i}"], settings,
+                                                      result.names)
+    if point_stages is not None:
+        faces, bary = result.point_map(0, 0, point_stages[0])
         out["point_face_0"], out["point_bary_0"] = np.asarray(faces, np.int64), np.asarray(bary, np.float64)
-        out["point_stage"] = np.array(str(point_stage))
+        out["point_stages"] = np.array([str(stage) for stage in point_stages])
     out["diagnostics"] = np.array(json.dumps({**result.diagnostics, "confidence": confidence}, default=_json_default))
     return out
 
@@ -176,9 +182,10 @@ def _confidence(core, shapes, i: int, p2p_i0, settings, names) -> dict:
     return {**info, "verdict": verdict, "reason": reason}
 
 
-def _solve_extra(core, shapes, roi_triangles, k: int, *, partial, settings, names, progress, stage, cache) -> dict:
-    """The arrays of ROI k (k >= 1) of :func:`solve`: its vertex maps of `stage` to the reference and its ROI
-    transfer, from its own refine_collection run (whose pairwise edges come from `cache`)."""
+def _solve_extra(core, shapes, roi_triangles, k: int, *, partial, settings, names, progress, stages, cache) -> dict:
+    """The arrays of ROI k (k >= 1) of :func:`solve`: each shape's vertex maps to the reference at its stage
+    (`stages`, one per shape) and its ROI transfer, from its own refine_collection run (whose pairwise edges come
+    from `cache`)."""
     result = core.refine_collection(
         shapes, np.asarray(roi_triangles, dtype=np.int64), partial=partial, settings=settings, names=names,
         progress=lambda fraction, message: progress(MAPS_FROM * fraction, message), cache=cache,
@@ -188,7 +195,7 @@ def _solve_extra(core, shapes, roi_triangles, k: int, *, partial, settings, name
         if i in result.failed:
             continue
         progress(MAPS_FROM + (1 - MAPS_FROM) * (i - 1) / (len(shapes) - 1), f"vertex maps of {result.names[i]}")
-        out[f"roi{k}_map_i0_{i}"] = np.asarray(result.vertex_map(i, 0, stage), dtype=np.int64)
+        out[f"roi{k}_map_i0_{i}"] = np.asarray(result.vertex_map(i, 0, stages[i]), dtype=np.int64)
         out[f"roi{k}_roi_function_{i}"] = np.asarray(result.roi_function(i), dtype=np.float64)
         out[f"roi{k}_roi_mask_{i}"] = np.asarray(result.roi_mask(i), dtype=bool)
     out[f"roi{k}_diagnostics"] = np.array(json.dumps(result.diagnostics, default=_json_default))
@@ -243,10 +250,10 @@ def main(job_dir: str) -> int:
                 settings=settings_from_dict(core, job["settings"]),
                 names=job["names"],
                 progress=progress,
-                point_stage=job.get("point_stage"),
+                point_stages=job.get("point_stages"),
                 cache_dir=job.get("cache_dir"),
                 extra_rois=extra,
-                extra_stage=job.get("extra_stage", "roi"),
+                extra_stages=job.get("extra_stages"),
             )
             tmp = os.path.join(job_dir, "result.tmp.npz")
             np.savez(tmp, **arrays)

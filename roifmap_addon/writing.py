@@ -50,6 +50,16 @@ def read_run_record(obj) -> dict | None:
     return json.loads(raw) if isinstance(raw, str) else None
 
 
+def is_stale(obj) -> bool:
+    """Whether the mesh of `obj` changed since the run whose record it holds (vertices moved, added or removed,
+    faces changed: mesh_io.mesh_fingerprint), so its outputs no longer describe it. Moving the object is no change.
+    False without a record, or with one from before records kept the mesh."""
+    record = read_run_record(obj)
+    if record is None or "mesh" not in record:
+        return False
+    return record["mesh"] != mesh_io.mesh_fingerprint(obj)
+
+
 def triangles_fingerprint(triangles: np.ndarray) -> dict:
     """What identifies the reference's triangulation the point maps index: the triangle count and a checksum."""
     tris = np.ascontiguousarray(triangles, dtype=np.int64)
@@ -90,7 +100,7 @@ def _shape_outputs(job: Job, arrays: dict, i: int) -> dict:
             "match": np.arange(len(vertices), dtype=np.int32),
             "confidence": np.ones(len(vertices), dtype=np.float32),
         }
-    stage = job.outputs.resolved_stage(job.partial)
+    stage = job.stage(i)
     m_i0 = arrays[f"map_i0_{stage}_{i}"]
     m_0i = arrays[f"map_0i_{stage}_{i}"]
     roi_function = arrays[f"roi_function_{i}"]
@@ -126,9 +136,10 @@ def _write_shape(obj, values: dict, job: Job) -> list[str]:
     return [name for _, name in o.entries()]
 
 
-def _run_record(job: Job, i: int, diagnostics: dict, arrays: dict, check: dict | None = None) -> str:
+def _run_record(obj, job: Job, i: int, diagnostics: dict, arrays: dict, check: dict | None = None) -> str:
     shapes = diagnostics.get("shapes") or []
     check = check or {}
+    point_stages = arrays.get("point_stages")
     return json.dumps(
         {
             "role": "reference" if i == 0 else "target",
@@ -140,12 +151,18 @@ def _run_record(job: Job, i: int, diagnostics: dict, arrays: dict, check: dict |
             "shapes": job.names,
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "core_version": core.__version__,
-            "partial": job.partial,
+            # this shape's kind: matched as a partial scan or as a full shape, "set" or "detected" (and the figures
+            # the detection gave, for a target whose kind was set too)
+            "partial": bool(job.partial[i]),
+            "partial_source": job.partial_source[i],
+            "partial_detection": job.partial_detection.get(job.names[i]),
             "roi_faces_triangles": int(len(job.roi_triangles)),
             "settings": worker.settings_to_dict(job.settings),
             "outputs": asdict(job.outputs),
-            "stage_used": job.outputs.resolved_stage(job.partial),
-            "point_stage": str(arrays["point_stage"]) if "point_stage" in arrays else None,
+            "stage_used": job.stage(i),
+            "point_stage": str(point_stages[i]) if point_stages is not None else None,
+            # the mesh the outputs describe: a later change makes them stale (is_stale)
+            "mesh": mesh_io.mesh_fingerprint(obj),
             "reference_faces": triangles_fingerprint(job.shapes[0][1]),
             "core_timings": diagnostics.get("timings", {}),
             # the pairwise stage's edges of this shape: read from the cache of an earlier run or computed
@@ -251,7 +268,8 @@ def apply(job: Job, arrays: dict, *, seconds: float = 0.0) -> RunReport:
     with mesh_io.object_mode():
         for i in indices:
             name = job.names[i]
-            entry = TargetReport(name, "failed", n_vertices=job.n_vertices[i])
+            entry = TargetReport(name, "failed", n_vertices=job.n_vertices[i], partial=bool(job.partial[i]),
+                                 partial_source=job.partial_source[i])
             obj = _find_object(job.uids[i], name)
             if obj is None or obj.type != "MESH":
                 entry.reason = "the object was removed during the run"
@@ -270,7 +288,7 @@ def apply(job: Job, arrays: dict, *, seconds: float = 0.0) -> RunReport:
                 entry.outputs = _write_shape(obj, values, job)
                 entry.warnings += _write_extra_rois(obj, job, arrays, i)
                 check = checks.get(name, {}) if i > 0 else {}
-                obj[mesh_io.RUN_KEY] = _run_record(job, i, diagnostics, arrays, check)
+                obj[mesh_io.RUN_KEY] = _run_record(obj, job, i, diagnostics, arrays, check)
                 entry.status = "written"
                 entry.confidence = check.get("confidence")
                 if check.get("verdict") == "suspect":

@@ -197,8 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     bpy.ops.object.mode_set(mode="OBJECT")
     for obj in bpy.context.view_layer.objects:
         obj.select_set(obj.name != "reference")
-    bpy.ops.roifmap.target_add_selected()
-    props.partial = True
+    bpy.ops.roifmap.target_add_selected()  # each scan's kind left at Detect: the run tells the cut scans itself
 
     t = time.perf_counter()
     result = bpy.ops.roifmap.refine_and_transfer("INVOKE_DEFAULT")  # background Blender: the blocking execute()

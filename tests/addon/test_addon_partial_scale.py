@@ -133,7 +133,7 @@ def test_a_doubtful_match_is_reported_suspect_with_its_reason(bpy, api, addon):
     props = bpy.context.scene.roifmap
     props.reference = objs[0]
     props.targets.add().object = objs[1]
-    props.partial = True
+    props.targets[0].partial = "PARTIAL"
     settings = {**SMALL, "partial_suspect_confidence": 1.01, "partial_fail_confidence": 0.0}
     report = api.refine_and_transfer(objs[0], objs[1:], settings=settings, partial=True)
     entry = next(t for t in report.targets if t.name == "s1")

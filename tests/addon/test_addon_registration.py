@@ -77,6 +77,10 @@ class FakeLayout:
         assert name in data.bl_rna.properties, f"{type(data).__name__} has no property {name!r}"
         self.log.append(("prop", name))
 
+    def prop_menu_enum(self, data, name, **kw):
+        self.prop(data, name)
+        self.log.append(("label", kw.get("text", "")))
+
     def operator(self, idname, **_kw):
         category, name = idname.split(".")
         assert hasattr(getattr(self.bpy.ops, category), name), idname
@@ -125,16 +129,22 @@ def test_every_panel_draws_existing_properties_and_operators(bpy, addon, scene, 
     assert ("label", f"{len(roi_faces)} ROI faces on reference") in log
     drawn = {name for kind, name in log if kind == "prop"}
     assert {"reference", "partial", "cclb_k", "lmh_k", "cclb_m", "lmh_m", "lmh_mu", "lmh_eta"} <= drawn
+    assert log.count(("prop", "partial")) == 2  # each target's kind, in its row
+    assert log.count(("label", "Detect")) == 2  # the default, nothing detected before a run
     assert {"roi_transfer", "write_mode", "out_roi_group", "out_confidence"} <= drawn
-    assert not {"partial_refine", "partial_iters"} & drawn  # partial options only for partial scans
+    assert {"partial_refine"} <= drawn  # a target set to Detect may be partial
     props = bpy.context.scene.roifmap
-    props.partial, props.partial_refine = True, "spectral"
+    for target in props.targets:
+        target.partial = "FULL"
+    drawn = {name for kind, name in _draw_all(bpy, addon) if kind == "prop"}
+    assert not {"partial_refine", "partial_iters"} & drawn  # partial options only when a target may be partial
+    props.targets[1].partial, props.partial_refine = "PARTIAL", "spectral"
     try:
         drawn = {name for kind, name in _draw_all(bpy, addon) if kind == "prop"}
         assert {"partial_refine", "partial_iters"} <= drawn
         assert props.settings().partial_init == "fspm"  # "Spectral" is the paper's chain as a whole
     finally:
-        props.partial, props.partial_refine = False, "extrinsic"
+        props.partial_refine = "extrinsic"
 
 
 def test_the_panel_shows_a_progress_bar_while_running(bpy, addon, scene):
