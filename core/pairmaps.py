@@ -49,7 +49,8 @@ def prepare_shape(shape, name: str, settings: Settings, n_eigs: int | None = Non
         raise MeshError(f"{name}: expected a (vertices, faces) pair") from exc
     clean = clean_mesh(vertices, faces, name, n_eigs)
     spec = compute_spectrum(
-        clean.vertices, clean.faces, n_eigs, laplacian_kind=settings.laplacian, sigma=settings.eigsh_sigma, name=name
+        clean.vertices, clean.faces, n_eigs, laplacian_kind=settings.laplacian, sigma=settings.eigsh_sigma, name=name,
+        budget=settings.spectrum_budget,
     )
     return clean, spec
 

@@ -238,3 +238,52 @@ def test_invalid_mesh_is_rejected_before_any_solve(shape):
     bad[5, 0] = np.nan
     with pytest.raises(MeshError, match="camel: 1 vertices have NaN"):
         compute_spectrum(bad, F, K, name="camel")
+
+
+@pytest.fixture(scope="module")
+def large():
+    """A mesh above a small budget: 6000 vertices, solved exactly and on the coarse space of budget 4000."""
+    shape = make_shape(6000, seed=3, deform=0.4)
+    exact = compute_spectrum(shape.vertices, shape.faces, 40, cache=False, budget=0)
+    coarse = compute_spectrum(shape.vertices, shape.faces, 40, cache=False, budget=4000)
+    return shape, exact, coarse
+
+
+def test_coarse_space_solve_matches_the_exact_eigenpairs(large):
+    """Above the budget: eigenvalues within 1 % of shift-invert Lanczos on the whole mesh, A-orthonormal
+    eigenvectors spanning the exact ones' subspace (principal angles), the generalised eigenproblem solved."""
+    _, exact, coarse = large
+    assert coarse.evals[0] == 0.0 and np.all(np.diff(coarse.evals) >= 0)
+    assert np.max(np.abs(coarse.evals[1:] - exact.evals[1:]) / exact.evals[1:]) < 0.01
+    gram = coarse.evecs.T @ (coarse.mass[:, None] * coarse.evecs)
+    assert np.abs(gram - np.eye(40)).max() < 1e-6
+    # the first 30 exact eigenvectors lie in the span of the 40 computed (cosines of the principal angles)
+    cosines = np.linalg.svd(exact.evecs[:, :30].T @ (exact.mass[:, None] * coarse.evecs), compute_uv=False)
+    assert cosines.min() > 0.999
+    residual = coarse.stiffness @ coarse.evecs - (coarse.mass[:, None] * coarse.evecs) * coarse.evals
+    relative = np.sqrt(np.einsum("nk,nk->k", residual, residual / coarse.mass[:, None]))[1:] / coarse.evals[1:]
+    assert relative.max() < 0.1
+
+
+def test_a_mesh_within_the_budget_is_solved_exactly_and_cached_apart(large):
+    shape, exact, coarse = large
+    within = compute_spectrum(shape.vertices, shape.faces, 40, cache=False, budget=len(shape.vertices))
+    assert np.array_equal(within.evals, exact.evals) and np.array_equal(within.evecs, exact.evecs)
+    clear_cache()
+    first = compute_spectrum(shape.vertices, shape.faces, 40, budget=4000)
+    again = compute_spectrum(shape.vertices, shape.faces, 40, budget=0)  # another method: not served the coarse
+    assert np.array_equal(first.evals, coarse.evals) and np.array_equal(again.evals, exact.evals)
+    assert not np.array_equal(first.evals, again.evals)
+    clear_cache()
+
+
+def test_coarse_space_keeps_one_zero_eigenvalue_per_piece():
+    """Two pieces, one far smaller than a coarse cell and inside a cell of the other (so the grid gives it no seed
+    of its own): the coarse solve still finds both constants."""
+    big, small = make_shape(3000, seed=2), make_shape(500, seed=4)
+    vertices = np.concatenate([big.vertices, 1e-3 * small.vertices + big.vertices[0]])
+    faces = np.concatenate([big.faces, small.faces + len(big.vertices)])
+    spec = compute_spectrum(vertices, faces, 12, cache=False, budget=2000)
+    exact = compute_spectrum(vertices, faces, 12, cache=False, budget=0)
+    assert np.sum(spec.evals < 1e-6) == np.sum(exact.evals < 1e-6) == 2
+    assert np.max(np.abs(spec.evals[2:] - exact.evals[2:]) / exact.evals[2:]) < 0.01
