@@ -98,29 +98,92 @@ def ransac_rigid(
         raise ValueError(f"ransac_rigid needs at least 3 matches, got {len(X)}")
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, len(X), size=(n_hypotheses, 3))
-    Xs, Ys = X[idx], Y[idx]  # (h, 3, 3): hypothesis, match, coordinate
+    R, t, spread = _triplet_motions(X[idx], Y[idx])
+    scores = np.where(spread > tau**2, _inlier_counts(R, t, X, Y, tau, batch), -1)
+    best = int(np.argmax(scores))
+    return _refit_on_inliers(X, Y, R[best], t[best], tau)
+
+
+def ransac_with_landmarks(
+    X: np.ndarray, Y: np.ndarray, X_lm: np.ndarray, Y_lm: np.ndarray, tau: float, tau_lm: float, *,
+    n_hypotheses: int = 4000, seed: int = 0, batch: int = 200,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`ransac_rigid` steered by trusted correspondences X_lm[k] -> Y_lm[k] (l, 3), l >= 1 (user landmarks).
+
+    Every hypothesis holds landmarks: the Kabsch fit of one (l = 1) or two of them (l >= 2, a random pair) with
+    random putative matches X[i] -> Y[i] (n, 3) filling the triplet, and for l >= 3 the fit of all landmarks. A
+    hypothesis carrying more landmarks within ``tau_lm`` wins, then the one carrying more putative matches within
+    tau: a landmark need not lie within tau (a limb in another pose moves its tip off the body's motion), but a
+    motion that sends it far from its partner (the mirror image of a symmetric shape fits its matches as well) is
+    not taken. The best is refitted on its inliers and the landmarks while it carries no fewer landmarks. Returns
+    (R (3, 3), t (3,), inliers (n,) bool, carried (l,) bool: the landmarks within tau_lm).
+    """
+    n_lm = len(X_lm)
+    if n_lm < 1 or len(X) < 3:
+        raise ValueError(f"ransac_with_landmarks needs a landmark and 3 matches, got {n_lm} and {len(X)}")
+    rng = np.random.default_rng(seed)
+    first = rng.integers(0, n_lm, size=n_hypotheses)
+    held = [first] if n_lm == 1 else [first, (first + rng.integers(1, n_lm, size=n_hypotheses)) % n_lm]
+    idx = rng.integers(0, len(X), size=(n_hypotheses, 3 - len(held)))
+    Xs = np.concatenate([X_lm[np.stack(held, axis=1)], X[idx]], axis=1)
+    Ys = np.concatenate([Y_lm[np.stack(held, axis=1)], Y[idx]], axis=1)
+    R, t, spread = _triplet_motions(Xs, Ys)
+    if n_lm >= 3:
+        R_lm, t_lm = rigid_fit(X_lm, Y_lm)
+        R, t = np.concatenate([R, R_lm[None]]), np.concatenate([t, t_lm[None]])
+        spread = np.append(spread, np.mean(np.sum((X_lm - X_lm.mean(axis=0)) ** 2, axis=1)))
+    carried = _inlier_counts(R, t, X_lm, Y_lm, tau_lm, batch)
+    scores = np.where(spread > tau**2, carried * (len(X) + 1) + _inlier_counts(R, t, X, Y, tau, batch), -1)
+    best = int(np.argmax(scores))
+    R, t = R[best], t[best]
+
+    def fit(R, t):
+        return (np.linalg.norm(X @ R.T + t - Y, axis=1) < tau, np.linalg.norm(X_lm @ R.T + t - Y_lm, axis=1) < tau_lm)
+
+    inliers, kept = fit(R, t)
+    for _ in range(3):
+        if inliers.sum() < 3:
+            break
+        R_new, t_new = rigid_fit(np.concatenate([X[inliers], X_lm]), np.concatenate([Y[inliers], Y_lm]))
+        inliers_new, kept_new = fit(R_new, t_new)
+        if kept_new.sum() < kept.sum():
+            break
+        R, t, inliers, kept = R_new, t_new, inliers_new, kept_new
+    return R, t, inliers, kept
+
+
+def _triplet_motions(Xs: np.ndarray, Ys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Kabsch fits of h triplets Xs -> Ys (h, 3, 3: hypothesis, match, coordinate): (R (h, 3, 3), t (h, 3),
+    spread (h,): the mean squared distance of each triplet's X points from their centroid)."""
     mx, my = Xs.mean(axis=1), Ys.mean(axis=1)
     Xc, Yc = Xs - mx[:, None], Ys - my[:, None]
     U, _, Vt = np.linalg.svd(np.einsum("hki,hkj->hij", Yc, Xc))
     d = np.where(np.linalg.det(U @ Vt) >= 0, 1.0, -1.0)
     R = np.einsum("hij,hj,hjk->hik", U, np.stack([np.ones_like(d), np.ones_like(d), d], axis=1), Vt)
     t = my - np.einsum("hij,hj->hi", R, mx)
-    spread = np.einsum("hki,hki->h", Xc, Xc) / 3
-    scores = np.full(n_hypotheses, -1)
-    for h0 in range(0, n_hypotheses, batch):
+    return R, t, np.einsum("hki,hki->h", Xc, Xc) / 3
+
+
+def _inlier_counts(R: np.ndarray, t: np.ndarray, X: np.ndarray, Y: np.ndarray, tau: float, batch: int) -> np.ndarray:
+    """(h,) how many matches X -> Y (n, 3) each motion (R (h, 3, 3), t (h, 3)) carries within tau, ``batch``
+    motions at a time (an (batch, n, 3) array)."""
+    counts = np.empty(len(R), dtype=np.int64)
+    for h0 in range(0, len(R), batch):
         sl = slice(h0, h0 + batch)
         moved = np.einsum("hij,nj->hni", R[sl], X) + t[sl, None]
-        count = (np.einsum("hni,hni->hn", moved - Y, moved - Y) < tau**2).sum(axis=1)
-        scores[sl] = np.where(spread[sl] > tau**2, count, -1)
-    best = int(np.argmax(scores))
-    R_best, t_best = R[best], t[best]
-    inliers = np.linalg.norm(X @ R_best.T + t_best - Y, axis=1) < tau
+        counts[sl] = (np.einsum("hni,hni->hn", moved - Y, moved - Y) < tau**2).sum(axis=1)
+    return counts
+
+
+def _refit_on_inliers(X, Y, R, t, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R, t, inliers (n,) bool): the motion refitted three times on the matches X -> Y it carries within tau."""
+    inliers = np.linalg.norm(X @ R.T + t - Y, axis=1) < tau
     for _ in range(3):
         if inliers.sum() < 3:
             break
-        R_best, t_best = rigid_fit(X[inliers], Y[inliers])
-        inliers = np.linalg.norm(X @ R_best.T + t_best - Y, axis=1) < tau
-    return R_best, t_best, inliers
+        R, t = rigid_fit(X[inliers], Y[inliers])
+        inliers = np.linalg.norm(X @ R.T + t - Y, axis=1) < tau
+    return R, t, inliers
 
 
 def icp_rigid(

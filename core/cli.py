@@ -134,9 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=2,
         action="append",
         metavar=("I", "FILE"),
-        help="corresponding vertices of the reference and shape I (full shapes): a text/.npy file of two integer "
-        "columns, reference vertex and its partner on I; repeat per shape. They steer that pair's fit (a mirrored "
-        "shape needs them) and keep their partners at every stage.",
+        help="corresponding vertices of the reference and shape I (a full shape or a partial scan): a text/.npy file "
+        "of two integer columns, reference vertex and its partner on I; repeat per shape. They steer that pair's fit "
+        "(a mirrored shape needs them) and keep their partners at every stage.",
     )
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
                         help="override a core.Settings parameter, e.g. --set cclb_m=20")

@@ -76,10 +76,13 @@ def refine_collection(
       content (both meshes, the settings the stage reads): a rerun with another ROI or other groupwise
       settings reads them instead of matching again; diagnostics["pairwise_edges"] says, per matched pair,
       "cached", "computed" or "failed". Given initial_maps are always refined again.
-    landmarks : optional {(0, i): (reference vertex ids (l,), their partners on shape i (l,))} (full shapes,
-      automatic initial maps): user-picked corresponding vertices. The pair's fit uses them as descriptors and
-      tries both orientations (a mirrored shape needs the orientation-reversing map; its pairs with other
-      instances try both too), and every stage's maps between the two shapes send each landmark to its partner.
+    landmarks : optional {(0, i): (reference vertex ids (l,), their partners on shape i (l,))} (automatic initial
+      maps): user-picked corresponding vertices. A full shape's fit uses them as descriptors and tries both
+      orientations (a mirrored shape needs the orientation-reversing map; its pairs with other instances try both
+      too); a partial scan is matched as it is or as its mirror image, whichever they agree with, by a RANSAC whose
+      hypotheses hold them (core.partial.match_partial; its partial pairs with other instances take the orientation
+      their pairs with the reference give). Every stage's maps between the two shapes send each landmark to its
+      partner.
     Returns a CollectionResult.
     """
     settings = settings or Settings()
@@ -119,7 +122,7 @@ def refine_collection(
     cleans = {i: c for i, (c, _) in prepared.items()}
     prepared_handles = {i: prepared_handles[i] for i in prepared}
     roi_0 = reference_roi(roi_faces, members[0], cleans[0])
-    pair_landmarks = _clean_landmarks(landmarks, cleans, names, parts, initial_maps is not None)
+    pair_landmarks = _clean_landmarks(landmarks, cleans, names, initial_maps is not None)
     timings["spectra"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -271,7 +274,7 @@ def _partial_flags(partial, names) -> list[bool]:
     return [bool(f) for f in flags]
 
 
-def _clean_landmarks(landmarks, cleans, names, parts: list[bool], given_maps: bool) -> dict:
+def _clean_landmarks(landmarks, cleans, names, given_maps: bool) -> dict:
     """{(i, 0): (ids on clean shape i, ids on the clean reference)} from the user's {(0, i): (ids on the
     reference, ids on shape i)}, checked (landmarks of a failed shape are left out with it)."""
     if not landmarks:
@@ -285,8 +288,6 @@ def _clean_landmarks(landmarks, cleans, names, parts: list[bool], given_maps: bo
             raise ValueError(f"landmarks: keys must be (0, i) with i an instance index in [1, {len(names)}), got "
                              f"{key!r}")
         i = int(key[1])
-        if parts[i]:
-            raise ValueError(f"landmarks[{key}]: {names[i]} may be partial; landmarks steer the fit of full shapes")
         try:
             ids_0, ids_i = (np.asarray(v) for v in value)
         except (TypeError, ValueError) as exc:

@@ -20,8 +20,8 @@ from .diskcache import content_key
 from .executor import Failure, Task
 from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import MeshReport, p2p_from_user
-from .pairwise import PairMaps, PreparedShape, match_pair, match_prepared, prepare_full_shape, weighted_samples
-from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings
+from .pairwise import PairMaps, PreparedShape, match_prepared, prepare_full_shape, weighted_samples
+from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings, match_partial
 from .settings import Settings
 from .spectra import Spectrum
 from .zoomout import zoomout
@@ -149,8 +149,11 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
     instances whose coverages of the reference are not nested (Settings.partial_containment) are not matched
     directly. cache : optional core.diskcache.DiskCache; a pair whose inputs (both clean meshes, names, the
     settings of this stage, the fit's start, its landmarks) it holds is read from it instead of matched.
-    landmarks : optional {(i, 0): ((l,) vertex ids on shape i, (l,) their partners on the reference)} (full
-    shapes): those pairs are fitted with landmark descriptors and both orientations (core.pairwise.match_prepared).
+    landmarks : optional {(i, 0): ((l,) vertex ids on shape i, (l,) their partners on the reference)}: those pairs
+    are fitted with landmark descriptors and both orientations (full shapes, core.pairwise.match_prepared) or
+    matched as the part or its mirror image with landmark-steered RANSAC (partial scans, core.partial.match_partial);
+    a partial pair of instances of which one was matched to the reference as a mirror image (its diagnostics'
+    "orientation") is matched reflected.
     A partial scan's Member.ratio is set in the reference's units once its pair with the reference gives its
     scale (the scan may be in other units). Returns (initial, refined, covered, edges): edges {(a, b):
     {"status": "computed", "cached" or "failed", "diagnostics": what the pair's match reports (a partial pair:
@@ -191,18 +194,23 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
                                         "through the reference")
                         continue
                 names = (members[a].name, members[b].name)
-                task = Task(_partial_pair_task, (prepared[a], prepared[b], settings, names), f"edge-{a}-{b}", label)
+                steer = (landmarks or {}).get((a, b))
+                # two instances of which one is a mirror image of the reference: the part is matched reflected
+                reflect = b != 0 and _reversing(info, a) != _reversing(info, b)
+                task = Task(_partial_pair_task, (prepared[a], prepared[b], settings, names, steer, reflect),
+                            f"edge-{a}-{b}", label)
+                extra = (None,) if steer is None and not reflect else (*(steer or (None, None)), reflect)
             else:
                 # a -> 0 -> b, with fm_0b ~ fm_b0^T (near-isometric): the fit of an instance pair starts there
                 start = fm_to_ref[b].T @ fm_to_ref[a] if a in fm_to_ref and b in fm_to_ref else None
                 # a shape matched to the reference with landmarks may be a mirror image: both orientations
                 both = any((x, 0) in (landmarks or {}) for x in (a, b))
-                if (a, b) in (landmarks or {}):  # (core.collection refuses landmarks on a partial shape)
+                if (a, b) in (landmarks or {}):
                     task = Task(_landmark_pair_task, (prepared[a], prepared[b], settings, landmarks[(a, b)]),
                                 f"edge-{a}-{b}", label)
                 else:
                     task = Task(_full_pair_task, (ready[a], ready[b], settings, start, both), f"edge-{a}-{b}", label)
-            extra = (None,) if partial else ((landmarks or {}).get((a, b), (None, None)) + (both,))
+                extra = (landmarks or {}).get((a, b), (None, None)) + (both,)
             keys[(a, b)] = None if cache is None else _edge_key(members[a], members[b], partial, settings, start, extra)
             results[(a, b)] = None if cache is None else _cached_pair(cache.load(keys[(a, b)]))
             pair_partial[(a, b)] = partial
@@ -295,14 +303,22 @@ def _landmark_pair_task(prepared_a, prepared_b, settings: Settings, landmarks) -
         return Failure(str(exc))
 
 
-def _partial_pair_task(part, full, settings: Settings, names) -> PairMaps | Failure:
+def _partial_pair_task(part, full, settings: Settings, names, landmarks=None, reflect: bool = False
+                       ) -> PairMaps | Failure:
+    """landmarks: optional ((l,) ids on the part, (l,) their partners on the full shape); reflect: match the
+    part's mirror image (core.partial.match_partial)."""
     # the clean meshes: cleaning them again is the identity, so the maps stay on clean vertices
     (clean_a, _), (clean_b, _) = part, full
     try:
-        return match_pair((clean_a.vertices, clean_a.faces), (clean_b.vertices, clean_b.faces), settings=settings,
-                          partial=True, names=names)
+        return match_partial((clean_a.vertices, clean_a.faces), (clean_b.vertices, clean_b.faces), settings=settings,
+                             names=names, landmarks=landmarks, reflect=reflect)
     except MATCH_ERRORS as exc:
         return Failure(str(exc))
+
+
+def _reversing(info: dict, x: int) -> bool:
+    """Whether instance x was matched to the reference as a mirror image (a pair of the first wave)."""
+    return info.get((x, 0), {}).get("diagnostics", {}).get("orientation") == "reversing"
 
 
 def check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> dict[tuple[int, int], np.ndarray]:

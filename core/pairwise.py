@@ -108,15 +108,16 @@ def match_pair(
 
     a, b : (vertices (N, 3) float, faces (F, 3) int) in the user's units (for ``partial=True`` in one
     common unit: a is the part, b the full shape).
-    landmarks : optional (l, 2) int array of corresponding vertex pairs (vertex on a, vertex on b); full
-    shapes only.
+    landmarks : optional (l, 2) int array of corresponding vertex pairs (vertex on a, vertex on b); they steer the
+    fit (full shapes: core.pairwise.match_prepared; a part: its orientation and rigid alignment,
+    core.partial.match_partial) and every map sends each landmark to its partner.
     Returns PairMaps with initial_ab (N_a,), initial_ba (N_b,), refined_ab (N_a,), refined_ba (N_b,).
     """
     settings = settings or Settings()
     if partial:
-        if landmarks is not None:
-            raise ValueError("landmarks are supported for full shapes only")
-        return match_partial(a, b, settings=settings, names=names)
+        lm_a, lm_b = _check_landmarks(landmarks, len(a[0]), len(b[0]))
+        steer = None if lm_a is None or not len(lm_a) else (lm_a, lm_b)
+        return match_partial(a, b, settings=settings, names=names, landmarks=steer)
     t = time.perf_counter()
     clean_a, spec_a = prepare_shape(a, names[0], settings)
     clean_b, spec_b = prepare_shape(b, names[1], settings)

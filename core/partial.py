@@ -19,6 +19,8 @@ smooth deformation, nearest vertices); ``Settings.partial_refine="spectral"`` ru
 seed paper Algorithm 1 instead, with the dossier's reading of its k_N update (§10, §20.1): a partial
 eigenfunction of index a corresponds to a full frequency of about a / slope, hence
 ``k_N = ceil(k_M / slope)`` (the paper prints ``k_M * slope``, which contradicts its own r x 60 output).
+User landmarks (match_partial's ``landmarks``) choose between the part and its mirror image and steer its RANSAC
+(core.partial_landmarks), and every map sends each landmark to its partner.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from .fspm import descriptor_nn_map, estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
 from .mesh import clean_mesh, face_areas, p2p_from_user
 from .pairmaps import PairMaps, maps_to_user, prepare_shape
+from .partial_landmarks import reflected, steer_part
 from .sampling import farthest_point_sampling
 from .settings import Settings
 from .shot import shot, vertex_normals
@@ -567,7 +570,7 @@ def covered_vertices(
     return distance <= radius * mean_edge
 
 
-def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
+def match_partial(a, b, *, settings: Settings, names=("a", "b"), landmarks=None, reflect: bool = False) -> PairMaps:
     """Vertex maps between a part a and a full shape b (core.match_pair with partial=True).
 
     Chain: spectra; the part's scale (:func:`estimate_part_scale`; from there on the part is a copy divided by
@@ -581,12 +584,18 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     map's confidence (:func:`map_confidence`) and verdict ("ok", "suspect" or "failed"; a warning says why). A
     part that cannot be matched at all raises PartialMatchError: no scale agrees with its descriptor matches
     (:func:`estimate_part_scale`).
+    landmarks : optional ((l,) vertex ids on a, (l,) their partners on b), the user's ids: the part is matched as it
+    is or as its mirror image, whichever they agree with, its RANSAC hypotheses hold them
+    (core.partial_landmarks), and every map sends each landmark to its partner; ``diagnostics["orientation"]``
+    says which. reflect : match the part's mirror image (e.g. two instances of which one is a mirror image).
     """
     timings: dict[str, float] = {}
     t = time.perf_counter()
     clean_a, spec_a = prepare_shape(a, names[0], settings, settings.partial_part_eigs)
     clean_b, spec_b = prepare_shape(b, names[1], settings, max(settings.partial_k_full, settings.fspm.k))
     Va, Fa, Vb, Fb = clean_a.vertices, clean_a.faces, clean_b.vertices, clean_b.faces
+    if reflect:  # the mirror image has the same spectrum and vertex ids
+        Va, Fa = reflected(Va, Fa)
     timings["spectra"] = time.perf_counter() - t
     warnings: list[str] = []
 
@@ -614,6 +623,12 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     if descr_a is None:
         descr_a = shot(Va, Fa, radius=radius, n_bins=settings.shot_bins, name=names[0])
     descr_nn = descriptor_nn_map(descr_a, descr_b)
+    steered = None
+    if landmarks is not None:
+        lm_a, lm_b = clean_a.from_user[landmarks[0]], clean_b.from_user[landmarks[1]]
+        steered = steer_part(Va, Fa, descr_a, Vb, descr_b, est.samples, (lm_a, lm_b), radius=radius, tol=tol,
+                             unit=spec_b.scale, settings=settings, name=names[0])
+        Va, Fa, descr_a, descr_nn = steered.vertices, steered.faces, steered.descriptors, steered.descr_nn
     timings["descriptors"] = time.perf_counter() - t - timings["scale"]
 
     t = time.perf_counter()
@@ -625,6 +640,10 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
         "scale_candidates": est.candidates,
         "scale_inliers": est.inlier_fraction,
     }
+    if steered is not None or reflect:
+        diagnostics["orientation"] = "reversing" if reflect != bool(steered and steered.reversing) else "preserving"
+    if steered is not None:
+        diagnostics.update(landmark_inliers=steered.inliers, landmarks_carried=steered.carried)
     if est.source not in ("unit", "given"):
         warnings.append(f"{names[0]}: in other units than {names[1]}: scale {est.scale:.4g} ({est.source}); "
                         "matched by a similarity (rotation, translation and that scale)")
@@ -663,8 +682,9 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
     if settings.partial_refine == "extrinsic":
         matches = [initial_ab] if settings.partial_init == "descriptor" else [initial_ab, descr_nn]
         reuse = settings.partial_init == "descriptor" and est.motion is not None
+        motion = steered.motion if steered is not None else est.motion if reuse else None
         ext = extrinsic_with_settings(matches, (Va, Fa), (Vb, Fb), spec_a, spec_b, settings, samples=est.samples,
-                                      motion=est.motion if reuse else None)
+                                      motion=motion)
         refined_ab, refined_ba = ext.p2p_mn, ext.p2p_nm
         k_a = max(min(rank, spec_a.k), 1)
         fm_ab = fm_from_p2p(refined_ba, spec_a.evecs[:, :k_a], spec_b.evecs[:, : settings.partial_k_full], spec_b.mass)
@@ -688,6 +708,9 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b")) -> PairMaps:
             k_init=settings.partial_k_init,
         )
         refined_ab, refined_ba, fm_ab, sizes = refined.p2p_mn, refined.p2p_nm, refined.fm_mn, refined.sizes
+    if steered is not None:
+        for p2p_ab, p2p_ba in ((initial_ab, initial_ba), (refined_ab, refined_ba)):
+            p2p_ab[lm_a], p2p_ba[lm_b] = lm_b, lm_a
     timings["zoomout"] = time.perf_counter() - t
     slope, area_ratio = rank / settings.partial_k_full, (spec_a.scale / spec_b.scale) ** 2
     covered = covered_vertices(refined_ab, Vb, Fb)

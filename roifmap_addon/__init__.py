@@ -1,7 +1,7 @@
 """Blender layer of roifmap: properties (props), operators (ops), the sidebar panel (ui), and the headless
-scripting API (api) they all use. api gathers the modules named for each concern: roi, job (prepare), solver
-(solve, WorkerRun), writing (apply, clear_results), transfer, qa, options and report; mesh_io does the bpy reading
-and writing, results the per-vertex outputs, worker runs the core in its own process.
+scripting API (api) they all use. api gathers the modules named for each concern: roi, landmarks, job (prepare),
+solver (solve, WorkerRun), writing (apply, clear_results), transfer, qa, options and report; mesh_io does the bpy
+reading and writing, results the per-vertex outputs, worker runs the core in its own process.
 
 The modules are imported in register(), so importing this package needs no bpy.
 """

@@ -13,7 +13,10 @@ reference through the refined maps, interpolated through the point maps, Replace
 load_maps and loaded_maps (maps_io.py: the command line's maps.npz, out and in, to drive transfer_attribute),
 clear_results, last_result and is_stale (writing.py: whether a target's mesh changed since its run),
 show_colormap (with view_state, restore_view and showing, which put back what it changed) and contact_sheet
-(qa.py); the outputs' names and the core's settings in options.py, RoifmapError and the reports in report.py.
+(qa.py); the outputs' names and the core's settings in options.py, RoifmapError and the reports in report.py;
+landmark pairs picked by hand, stored on each target's mesh and passed to the run: add_landmark_pair (or
+add_landmark_pair_from_selection in Edit Mode), landmark_pairs, landmark_reference, select_landmark,
+remove_landmark_pair, clear_landmarks (landmarks.py).
 Each target is matched as a full shape or a partial scan: prepare's `partial` sets it, or detects it from the mesh.
 
 This module only gathers those names, so that ``from roifmap_addon import api`` is the one import scripts need.
@@ -29,6 +32,15 @@ import time
 from .. import core
 from . import worker
 from .job import Job, prepare
+from .landmarks import (
+    add_landmark_pair,
+    add_landmark_pair_from_selection,
+    clear_landmarks,
+    landmark_pairs,
+    landmark_reference,
+    remove_landmark_pair,
+    select_landmark,
+)
 from .maps_io import LoadedMaps, MapLink, export_maps, forget_loaded_maps, load_maps, loaded_maps
 from .options import OUTPUT_STAGES, OutputOptions, make_settings
 from .qa import contact_sheet, restore_view, show_colormap, showing, view_state
@@ -66,16 +78,21 @@ __all__ = [
     "TargetReport",
     "WorkerRun",
     "active_roi",
+    "add_landmark_pair",
+    "add_landmark_pair_from_selection",
     "add_roi",
     "apply",
     "cache_dir",
     "check_roi_name",
+    "clear_landmarks",
     "clear_results",
     "clear_roi",
     "contact_sheet",
     "export_maps",
     "forget_loaded_maps",
     "is_stale",
+    "landmark_pairs",
+    "landmark_reference",
     "load_maps",
     "loaded_maps",
     "core",  # the core package (core.Cancelled, core.Settings) for scripts that have only api
@@ -83,11 +100,13 @@ __all__ = [
     "make_settings",
     "prepare",
     "refine_and_transfer",
+    "remove_landmark_pair",
     "remove_roi",
     "rename_roi",
     "restore_view",
     "roi_faces",
     "roi_names",
+    "select_landmark",
     "select_roi",
     "set_roi_from_selection",
     "set_roi_from_vertex_group",
@@ -112,6 +131,8 @@ def refine_and_transfer(
     False, or None / "detect". The report and each run record say each target's kind and whether it was detected;
     a target set to False that looks partial gets a warning. With OutputOptions.stage "auto" each target's outputs
     follow the stage of its own kind (pairwise maps for a partial scan, the ROI stage for a full shape).
+    Each target's landmark pairs (landmark_pairs) steer its match, full or partial, and its run record lists those
+    used; a pair whose vertex no longer exists is skipped with a warning naming the object.
     progress(fraction, message) may raise core.Cancelled to stop (nothing is written, the exception propagates)."""
     start = time.perf_counter()
     job = prepare(reference, targets, settings=settings, partial=partial, outputs=outputs)

@@ -10,7 +10,7 @@ import bpy
 import numpy as np
 
 from .. import core
-from . import mesh_io, results, roi
+from . import landmarks, mesh_io, results, roi
 from .options import OutputOptions, make_settings
 from .report import RoifmapError, require_mesh
 
@@ -42,6 +42,8 @@ class Job:
     cleaned : shape name -> the core's notes on what it cleans on that mesh before matching (core.mesh.clean_mesh);
               shapes with nothing to clean are absent
     reference_triangle_face : (T_0,) the reference polygon each of its triangles (shapes[0][1]) comes from
+    landmarks : target name -> its landmark pairs the run uses, [reference vertex, target vertex] each (landmarks.py;
+                pairs it cannot use are skipped, with a warning)
     """
 
     names: list[str]
@@ -62,6 +64,12 @@ class Job:
     reference_triangle_face: np.ndarray | None = None  # (T_0,) the polygon of each reference triangle
     roi_name: str = roi.DEFAULT_ROI
     extra_rois: list[ExtraRoi] = field(default_factory=list)
+    landmarks: dict[str, list[list[int]]] = field(default_factory=dict)
+
+    def shape_landmarks(self) -> dict[int, np.ndarray]:
+        """{shape index i: (l, 2) int64 [reference vertex, vertex of shape i]} of the shapes with landmarks."""
+        return {i: np.asarray(self.landmarks[name], dtype=np.int64).reshape(-1, 2)
+                for i, name in enumerate(self.names) if name in self.landmarks}
 
     def stage(self, i: int) -> str:
         """The stage whose maps the outputs of shape i follow (OutputOptions.resolved_stage of its own kind)."""
@@ -92,6 +100,7 @@ def prepare(reference, targets, *, settings=None, partial=None, outputs: OutputO
     even cleaned (core.mesh.clean_mesh refuses them) are left out (Job.failed) so the rest can run; the run is
     refused when none is left. Cleanable defects (duplicate and loose vertices, degenerate faces, extra islands)
     are cleaned by the core on a copy, as in core.refine_collection, and reported once per object (Job.cleaned).
+    Each target's landmark pairs (landmarks.py) steer its match; a pair it cannot use is reported and skipped.
     """
     outputs = outputs or OutputOptions()
     outputs.check()
@@ -180,6 +189,8 @@ def prepare(reference, targets, *, settings=None, partial=None, outputs: OutputO
     for obj in [reference, *kept]:
         warnings += _mesh_warnings(obj, listed)
 
+    pairs, landmark_warnings = landmarks.run_landmarks(reference, kept)
+    warnings += landmark_warnings
     roi_triangles = np.flatnonzero(roi_flags[tri_polys[0]]).astype(np.int64)
     roi_vertices = np.zeros(len(shapes[0][0]), dtype=bool)
     roi_vertices[shapes[0][1][roi_triangles].ravel()] = True
@@ -203,6 +214,7 @@ def prepare(reference, targets, *, settings=None, partial=None, outputs: OutputO
         reference_triangle_face=tri_polys[0],
         roi_name=(roi.roi_names(reference) or [roi.DEFAULT_ROI])[0],
         extra_rois=_extra_rois(reference, tri_polys[0], shapes[0][1], len(shapes[0][0])),
+        landmarks={name: [list(p) for p in found] for name, found in pairs.items()},
     )
 
 

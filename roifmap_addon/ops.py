@@ -13,7 +13,7 @@ import json
 import time
 
 import bpy
-from bpy.props import EnumProperty, StringProperty
+from bpy.props import EnumProperty, IntProperty, StringProperty
 
 from .. import core
 from . import api
@@ -634,6 +634,104 @@ class ROIFMAP_OT_contact_sheet(bpy.types.Operator):
         return {"FINISHED"}
 
 
+# ---------------------------------------------------------------------------------------------- landmark pairs
+
+
+def _highlighted_target(context):
+    """The mesh of the target list's highlighted row, or None."""
+    props = _props(context)
+    if not len(props.targets):
+        return None
+    return props.targets[max(0, min(props.targets_index, len(props.targets) - 1))].object
+
+
+def _landmark_call(op, context, call, message) -> set[str]:
+    """Run ``call(reference, target)`` on the Reference and the highlighted target and report ``message(result)``."""
+    reference, target = _props(context).reference, _highlighted_target(context)
+    if reference is None or target is None:
+        op.report({"ERROR"}, "Choose a Reference and highlight a target in the list")
+        return {"CANCELLED"}
+    try:
+        result = call(reference, target)
+    except api.RoifmapError as exc:
+        op.report({"ERROR"}, str(exc))
+        return {"CANCELLED"}
+    op.report({"INFO"}, message(result, target))
+    return {"FINISHED"}
+
+
+class ROIFMAP_OT_landmark_add(bpy.types.Operator):
+    """Pair the one vertex selected on the Reference with the one selected on a target (both in Edit Mode together:
+    select them, Tab); the pair steers that target's match"""
+
+    bl_idname = "roifmap.landmark_add"
+    bl_label = "Add Landmark Pair"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        props = _props(context)
+        if props.reference is None:
+            self.report({"ERROR"}, "Choose a Reference first")
+            return {"CANCELLED"}
+        try:
+            target, index = api.add_landmark_pair_from_selection(props.reference, props.target_objects(),
+                                                                 context.objects_in_mode)
+        except api.RoifmapError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        props.targets_index = props.target_objects().index(target)  # the panel lists the pairs of this target
+        self.report({"INFO"}, f"{target.name}: landmark pair {index + 1} added")
+        return {"FINISHED"}
+
+
+class ROIFMAP_OT_landmark_select(bpy.types.Operator):
+    """Select the two vertices of this landmark pair, on the Reference and on the highlighted target"""
+
+    bl_idname = "roifmap.landmark_select"
+    bl_label = "Select Landmark"
+    bl_options = {"REGISTER", "UNDO"}
+
+    index: IntProperty(name="Pair", min=0)
+
+    def execute(self, context):
+        return _landmark_call(self, context, lambda ref, target: api.select_landmark(ref, target, self.index),
+                              lambda _, target: f"{target.name}: landmark pair {self.index + 1} selected")
+
+
+class ROIFMAP_OT_landmark_remove(bpy.types.Operator):
+    """Remove this landmark pair of the highlighted target"""
+
+    bl_idname = "roifmap.landmark_remove"
+    bl_label = "Remove Landmark Pair"
+    bl_options = {"REGISTER", "UNDO"}
+
+    index: IntProperty(name="Pair", min=0)
+
+    def execute(self, context):
+        return _landmark_call(self, context, lambda _, target: api.remove_landmark_pair(target, self.index),
+                              lambda _, target: f"{target.name}: landmark pair {self.index + 1} removed")
+
+
+class ROIFMAP_OT_landmark_clear(bpy.types.Operator):
+    """Remove every landmark pair of the highlighted target"""
+
+    bl_idname = "roifmap.landmark_clear"
+    bl_label = "Clear Landmarks"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        return _landmark_call(self, context, lambda _, target: api.clear_landmarks(target),
+                              lambda count, target: f"{target.name}: {count} landmark pairs removed")
+
+
+LANDMARK_CLASSES = (
+    ROIFMAP_OT_landmark_add,
+    ROIFMAP_OT_landmark_select,
+    ROIFMAP_OT_landmark_remove,
+    ROIFMAP_OT_landmark_clear,
+)
+
+
 CLASSES = (
     ROIFMAP_OT_set_roi_from_selection,
     ROIFMAP_OT_set_roi_from_vertex_group,
@@ -652,6 +750,7 @@ CLASSES = (
     ROIFMAP_OT_load_maps,
     ROIFMAP_OT_show_colormap,
     ROIFMAP_OT_contact_sheet,
+    *LANDMARK_CLASSES,
 )
 
 

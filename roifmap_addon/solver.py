@@ -59,6 +59,7 @@ def solve(job: Job, progress=None) -> dict:
             cache_dir=folder,
             extra_rois=[(r.name, r.triangles) for r in job.extra_rois],
             extra_stages=job.stages,
+            landmarks=job.shape_landmarks(),
         )
     except core.Cancelled:
         raise
@@ -86,6 +87,7 @@ class WorkerRun:
         arrays.update({f"roi_triangles_{k}": r.triangles for k, r in enumerate(job.extra_rois, start=1)})
         for i, (vertices, triangles) in enumerate(job.shapes):
             arrays[f"vertices_{i}"], arrays[f"triangles_{i}"] = vertices, triangles
+        arrays.update({f"landmarks_{i}": pairs for i, pairs in job.shape_landmarks().items()})
         np.savez(os.path.join(self.dir, worker.INPUT_FILE), **arrays)
         spec = {
             "sys_path": [p for p in sys.path if isinstance(p, str) and p],

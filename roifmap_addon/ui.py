@@ -257,10 +257,45 @@ class ROIFMAP_PT_qa(_Panel, bpy.types.Panel):
         self.layout.operator("roifmap.contact_sheet", icon="RENDER_STILL")
 
 
+class ROIFMAP_PT_landmarks(_Panel, bpy.types.Panel):
+    """The landmark pairs of the highlighted target: put the Reference and that target in Edit Mode together, select
+    one vertex on each, Add Landmark Pair."""
+
+    bl_label = "Landmarks"
+    bl_parent_id = "ROIFMAP_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        props = context.scene.roifmap
+        layout = self.layout
+        layout.operator("roifmap.landmark_add", icon="ADD")
+        target = props.targets[min(props.targets_index, len(props.targets) - 1)].object if len(props.targets) else None
+        if target is None or target.type != "MESH":
+            layout.label(text="Highlight a target to list its pairs")
+            return
+        pairs = api.landmark_pairs(target)
+        reference = props.reference
+        picked_on = api.landmark_reference(target)
+        if not pairs:
+            layout.label(text=f"No landmark pairs on {target.name}")
+            return
+        if reference is not None and picked_on is not None and picked_on != reference.data.name:
+            layout.label(text=f"Picked on the mesh '{picked_on}': not used with this Reference", icon="ERROR")
+        layout.label(text=f"{target.name}: {len(pairs)} pairs (Reference vertex, target vertex)")
+        col = layout.column(align=True)
+        for k, (r, t) in enumerate(pairs):
+            row = col.row(align=True)
+            row.label(text=f"{k + 1}:  {r}  \u2194  {t}")
+            row.operator("roifmap.landmark_select", text="", icon="RESTRICT_SELECT_OFF").index = k
+            row.operator("roifmap.landmark_remove", text="", icon="X").index = k
+        layout.operator("roifmap.landmark_clear", icon="TRASH")
+
+
 CLASSES = (
     ROIFMAP_UL_rois,
     ROIFMAP_UL_targets,
     ROIFMAP_PT_main,
+    ROIFMAP_PT_landmarks,
     ROIFMAP_PT_parameters,
     ROIFMAP_PT_outputs,
     ROIFMAP_PT_transfer,

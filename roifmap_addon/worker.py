@@ -11,7 +11,7 @@ A job folder holds
                  point map, or null)
   input.npz    : vertices_<i> (N_i, 3) float64, triangles_<i> (T_i, 3) int64, roi_triangles (R,) int64, and
                  roi_triangles_<k> for the ROIs after the first, named in job.json's extra_rois (each shape's maps
-                 follow its entry of extra_stages)
+                 follow its entry of extra_stages), landmarks_<i> (l, 2) int64 for the shapes with landmark pairs
 The worker writes
   messages.jsonl : one JSON object per line: {"progress": f, "message": s} while it runs, then one
                    {"status": "done" | "cancelled" | "error", ...}
@@ -66,7 +66,7 @@ def _json_default(value):
 
 
 def solve(core, shapes, roi_triangles, *, partial, settings, names, progress=None, point_stages=None,
-          cache_dir=None, extra_rois=(), extra_stages=None) -> dict:
+          cache_dir=None, extra_rois=(), extra_stages=None, landmarks=None) -> dict:
     """Run core.refine_collection and flatten its result into the arrays the add-on writes.
 
     shapes : list of (vertices (N_i, 3) float64, triangles (T_i, 3) int64), shapes[0] the reference
@@ -91,14 +91,18 @@ def solve(core, shapes, roi_triangles, *, partial, settings, names, progress=Non
     pairwise stage is computed once for all: "roi<k>_map_i0_<i>" (the vertex maps of shape i's entry of
     `extra_stages`, default "roi"),
     "roi<k>_roi_function_<i>", "roi<k>_roi_mask_<i>" for k = 1, 2, ... and "roi<k>_diagnostics" (JSON).
+    landmarks : optional {shape index i: (l, 2) int [reference vertex, vertex of shape i]}, passed to every
+    refine_collection as its landmarks {(0, i): (reference ids, ids on i)} (the same for every ROI, so the pairwise
+    edges are shared).
     """
     report = progress or (lambda fraction, message: None)
+    landmarks = {(0, i): (np.asarray(p)[:, 0], np.asarray(p)[:, 1]) for i, p in (landmarks or {}).items()} or None
     extra_rois = list(extra_rois)
     share = 1.0 / (1.0 + EXTRA_SHARE * len(extra_rois))  # of the progress bar, for the first ROI
     with _pairwise_cache(cache_dir, bool(extra_rois)) as cache:
         out = _solve_first(core, shapes, roi_triangles, partial=partial, settings=settings, names=names,
                            progress=lambda fraction, message: report(share * fraction, message),
-                           point_stages=point_stages, cache=cache)
+                           point_stages=point_stages, cache=cache, landmarks=landmarks)
         for k, (name, triangles) in enumerate(extra_rois, start=1):
             start = share * (1.0 + EXTRA_SHARE * (k - 1))
 
@@ -106,7 +110,8 @@ def solve(core, shapes, roi_triangles, *, partial, settings, names, progress=Non
                 report(start + share * EXTRA_SHARE * fraction, f"ROI '{name}': {message}")
 
             out.update(_solve_extra(core, shapes, triangles, k, partial=partial, settings=settings, names=names,
-                                    progress=step, stages=extra_stages or ["roi"] * len(shapes), cache=cache))
+                                    progress=step, stages=extra_stages or ["roi"] * len(shapes), cache=cache,
+                                    landmarks=landmarks))
     report(1.0, "done")
     return out
 
@@ -127,13 +132,14 @@ def _pairwise_cache(cache_dir, shared: bool):
         yield None
 
 
-def _solve_first(core, shapes, roi_triangles, *, partial, settings, names, progress, point_stages, cache) -> dict:
+def _solve_first(core, shapes, roi_triangles, *, partial, settings, names, progress, point_stages, cache,
+                 landmarks=None) -> dict:
     """The arrays of :func:`solve` for the first ROI (every stage's vertex maps, the point maps)."""
     report = progress
     result = core.refine_collection(
         shapes, roi_triangles, partial=partial, settings=settings, names=names,
         progress=lambda fraction, message: report(MAPS_FROM * fraction, message),
-        cache=cache,
+        cache=cache, landmarks=landmarks,
     )
     out = {"roi_function_0": np.asarray(result.roi_function(0)), "roi_mask_0": np.asarray(result.roi_mask(0))}
     confidence = {}  # partial shapes: name -> core.partial.map_confidence of the written map, with its verdict
@@ -182,13 +188,14 @@ def _confidence(core, shapes, i: int, p2p_i0, settings, names) -> dict:
     return {**info, "verdict": verdict, "reason": reason}
 
 
-def _solve_extra(core, shapes, roi_triangles, k: int, *, partial, settings, names, progress, stages, cache) -> dict:
+def _solve_extra(core, shapes, roi_triangles, k: int, *, partial, settings, names, progress, stages, cache,
+                 landmarks=None) -> dict:
     """The arrays of ROI k (k >= 1) of :func:`solve`: each shape's vertex maps to the reference at its stage
     (`stages`, one per shape) and its ROI transfer, from its own refine_collection run (whose pairwise edges come
     from `cache`)."""
     result = core.refine_collection(
         shapes, np.asarray(roi_triangles, dtype=np.int64), partial=partial, settings=settings, names=names,
-        progress=lambda fraction, message: progress(MAPS_FROM * fraction, message), cache=cache,
+        progress=lambda fraction, message: progress(MAPS_FROM * fraction, message), cache=cache, landmarks=landmarks,
     )
     out = {}
     for i in range(1, len(shapes)):
@@ -242,6 +249,7 @@ def main(job_dir: str) -> int:
                 shapes = [(data[f"vertices_{i}"], data[f"triangles_{i}"]) for i in range(len(job["names"]))]
                 roi = data["roi_triangles"]
                 extra = [(name, data[f"roi_triangles_{k}"]) for k, name in enumerate(job.get("extra_rois", []), 1)]
+                landmarks = {i: data[f"landmarks_{i}"] for i in range(len(shapes)) if f"landmarks_{i}" in data.files}
             arrays = solve(
                 core,
                 shapes,
@@ -254,6 +262,7 @@ def main(job_dir: str) -> int:
                 cache_dir=job.get("cache_dir"),
                 extra_rois=extra,
                 extra_stages=job.get("extra_stages"),
+                landmarks=landmarks,
             )
             tmp = os.path.join(job_dir, "result.tmp.npz")
             np.savez(tmp, **arrays)

@@ -168,8 +168,13 @@ def _run_record(obj, job: Job, i: int, diagnostics: dict, arrays: dict, check: d
             # the pairwise stage's edges of this shape: read from the cache of an earlier run or computed
             "pairwise_edges": [{"with": job.names[b if a == i else a], "status": e["status"]}
                                for e in diagnostics.get("pairwise_edges", []) for a, b in [e["shapes"]] if i in (a, b)],
+            # the groupwise stage of the collection: "cached" (an earlier run's, same shapes and settings) or
+            # "computed"
+            "groupwise_stage": diagnostics.get("groupwise_stage"),
             "shape_diagnostics": shapes[i] if i < len(shapes) else {},
             "rois": _roi_records(job, i, arrays),
+            # the landmark pairs that steered this target's match: [reference vertex, target vertex] each
+            "landmarks": job.landmarks.get(job.names[i], []),
         },
         default=str,
     )

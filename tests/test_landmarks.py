@@ -1,12 +1,13 @@
 """Landmarks (refine_collection(..., landmarks=...)): a mirrored instance, which the automatic match confuses
-with its mirror image, is matched with three landmark pairs, and each landmark keeps its partner at every
-stage."""
+with its mirror image, is matched with three landmark pairs, a mirrored partial scan with two, and each landmark
+keeps its partner at every stage."""
 
 import numpy as np
 import pytest
 
 from core import Settings, match_pair, refine_collection
-from core.synthetic import ball_roi_faces, make_collection
+from core.evaluate import mean_geodesic_error
+from core.synthetic import ball_roi_faces, make_collection, parameter_truth
 
 STAGES = ("initial", "pairwise", "groupwise", "roi")
 FAST = Settings(fit_k=30, zoomout_k_final=40, lmh_k=10, lmh_m=6)
@@ -73,5 +74,48 @@ def test_bad_landmarks_are_refused_with_the_shape_named(mirrored):
         refine_collection(shapes, roi, settings=FAST, landmarks={(2, 0): (lm, lm)})
     with pytest.raises(ValueError, match="shape 2"):
         refine_collection(shapes, roi, settings=FAST, landmarks={(0, 2): (lm, lm + 10**6)})
-    with pytest.raises(ValueError, match="partial"):
-        refine_collection(shapes, roi, settings=FAST, partial=True, landmarks={(0, 2): (lm, lm)})
+
+
+@pytest.fixture(scope="module")
+def mirrored_scan():
+    """(shapes, ROI faces, truths, landmark ids): the reference, a full posed instance and a cut scan of another
+    instance mirrored left-right (vertex ids kept, so its truths are the cut scan's: 2 -> 0 and 2 -> 1), and the
+    scan's limb tips with their true partners on the reference."""
+    coll = make_collection(3, 1200, seed=6, partial=True)
+    ref, full, scan = coll.shapes[0], coll.uncut[1], coll.shapes[2]
+    shapes = [(ref.vertices, ref.faces), (full.vertices, full.faces), (scan.vertices * MIRROR, scan.faces[:, ::-1])]
+    truths = {0: coll.truth(2, 0), 1: parameter_truth(scan.sphere_points, full.sphere_points)}
+    ids_2 = np.array([scan.landmarks[k] for k in ("arm_l", "head")])  # the tips the cut kept
+    roi = ball_roi_faces(ref.vertices, ref.faces, ref.landmarks["arm_l"], 0.1)
+    return shapes, roi, truths, (truths[0][ids_2], ids_2)
+
+
+def _scan_error(result, shapes, truths, j: int, stage: str) -> float:
+    """Mean geodesic error on shape j (sqrt-area units) of the mirrored scan's map 2 -> j at ``stage``."""
+    rows = np.flatnonzero(truths[j] >= 0)
+    return mean_geodesic_error(*shapes[j], result.vertex_map(2, j, stage)[rows], truths[j][rows])
+
+
+def test_two_landmark_pairs_match_a_mirrored_partial_scan_at_every_stage(mirrored_scan):
+    shapes, roi, truths, (ids_0, ids_2) = mirrored_scan
+    plain = refine_collection(shapes, roi, settings=FAST, partial=[False, False, True])
+    result = refine_collection(shapes, roi, settings=FAST, partial=[False, False, True],
+                               landmarks={(0, 2): (ids_0, ids_2)})
+    orientation = {tuple(e["shapes"]): e["diagnostics"].get("orientation")
+                   for e in result.diagnostics["pairwise_edges"]}
+    # the scan is matched as its mirror image, to the reference and (taking that orientation) to the instance
+    assert orientation[(2, 0)] == "reversing" and orientation[(2, 1)] == "reversing"
+    for stage in STAGES[1:]:
+        plain_error = _scan_error(plain, shapes, truths, 0, stage)
+        # without landmarks the scan lands twisted, its left on the reference's right (about 0.3 of sqrt(area))
+        assert plain_error > 0.2, stage
+        assert _scan_error(result, shapes, truths, 0, stage) < 0.15 * plain_error, stage
+        assert _scan_error(result, shapes, truths, 1, stage) < 0.15 * _scan_error(plain, shapes, truths, 1, stage)
+    for stage in STAGES:
+        assert _within_one_ring(result.vertex_map(2, 0, stage)[ids_2], ids_0, shapes[0][1]), stage
+        assert _within_one_ring(result.vertex_map(0, 2, stage)[ids_0], ids_2, shapes[2][1]), stage
+
+
+def _within_one_ring(images: np.ndarray, partners: np.ndarray, faces: np.ndarray) -> bool:
+    """Whether each image (l,) is its partner (l,) or one of the partner's neighbours on the mesh of ``faces``."""
+    return all(x in np.unique(faces[(faces == v).any(axis=1)]) for x, v in zip(images, partners, strict=True))

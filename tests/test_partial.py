@@ -128,11 +128,21 @@ def test_match_pair_partial_end_to_end(full, part):
         assert key in res.diagnostics
 
 
-def test_partial_refuses_landmarks(full, part):
+def test_one_landmark_pair_matches_the_parts_mirror_image(full, part):
+    """A part mirrored left-right (faces reversed: outward normals) has no rigid motion onto the full shape; one
+    landmark pair picks the reflection, and the map sends the landmark to its partner."""
     shape, _ = full
-    Vp, Fp, _, _ = part
-    with pytest.raises(ValueError, match="landmarks"):
-        match_pair((Vp, Fp), (shape.vertices, shape.faces), partial=True, landmarks=np.array([[0, 0]]))
+    Vp, Fp, kept, _ = part
+    mirrored = (Vp * np.array([1.0, -1.0, 1.0]), Fp[:, ::-1])
+    q = int(np.argmax(Vp[:, 1]))  # a part vertex far from the mirror plane
+    plain = match_pair(mirrored, (shape.vertices, shape.faces), partial=True)
+    res = match_pair(mirrored, (shape.vertices, shape.faces), partial=True, landmarks=np.array([[q, kept[q]]]))
+    assert res.diagnostics["orientation"] == "reversing" and "orientation" not in plain.diagnostics
+    err = mean_geodesic_error(shape.vertices, shape.faces, res.refined_ab, kept)
+    assert err < 0.05 < mean_geodesic_error(shape.vertices, shape.faces, plain.refined_ab, kept)
+    assert res.refined_ab[q] == kept[q] and res.initial_ab[q] == kept[q] and res.refined_ba[kept[q]] == q
+    with pytest.raises(ValueError, match="outside shape a"):
+        match_pair(mirrored, (shape.vertices, shape.faces), partial=True, landmarks=np.array([[len(Vp), 0]]))
 
 
 def test_extrinsic_refinement_ignores_the_parts_frame(full, part):
@@ -164,6 +174,30 @@ def test_consistent_anchors_drop_a_wrong_match():
     wrong[4, 4] = 0
     keep = consistent_anchors(dist, wrong, 0.03)
     assert 4 not in keep and len(keep) == 11
+
+
+def test_landmarks_steer_ransac_to_the_motion_they_agree_with():
+    """Two rigid motions among the matches (the larger carries 35 %, the other 25 %): ransac_rigid finds the larger,
+    a single landmark pair of the other steers ransac_with_landmarks to it."""
+    from core.align import ransac_rigid, ransac_with_landmarks
+
+    rng = np.random.default_rng(2)
+    X = rng.random((400, 3))
+    motions = []
+    for _ in range(2):
+        Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        motions.append((Q * np.sign(np.linalg.det(Q)), rng.normal(size=3)))
+    group = rng.choice(3, size=400, p=[0.35, 0.25, 0.4])  # 2: wrong matches
+    Y = rng.random((400, 3)) * 3
+    for g, (Q, shift) in enumerate(motions):
+        Y[group == g] = X[group == g] @ Q.T + shift
+    Q_small, shift_small = motions[1]
+    R, _, _ = ransac_rigid(X, Y, 0.01)
+    assert np.allclose(R, motions[0][0], atol=1e-6)
+    x_lm = np.array([[0.5, 0.5, 0.5]])
+    R, t, inliers, carried = ransac_with_landmarks(X, Y, x_lm, x_lm @ Q_small.T + shift_small, 0.01, 0.05)
+    assert np.allclose(R, Q_small, atol=1e-6) and np.allclose(t, shift_small, atol=1e-6)
+    assert inliers[group == 1].all() and carried.all()
 
 
 def test_ransac_rigid_recovers_a_motion_from_mostly_wrong_matches():
