@@ -17,7 +17,7 @@ import numpy as np
 
 from .diskcache import DiskCache, content_key
 from .executor import Failure, InProcess, Task
-from .groupwise import consistent_stages, trusted_vertices
+from .groupwise import consistent_stages, placed_part, trusted_vertices
 from .lmh import LocalHarmonics
 from .mesh import MeshError, face_areas
 from .network import (
@@ -203,14 +203,15 @@ def refine_collection(
             global_cclb = json.loads(str(held["cclb"]))
         groupwise_status = "computed" if held is None else "cached"
         timings["cclb"] = time.perf_counter() - t
-    # partial: the part vertices whose near-exact pairwise image the groupwise stages keep (core.groupwise)
-    trusted = [None] * n
-    if partial and last_stage != "pairwise":
-        for i in range(1, n):
-            if parts[order[i]] and (i, 0) in refined and covered.get(i) is not None:
-                scale = edge_info.get((order[i], 0), {}).get("diagnostics", {}).get("scale", 1.0)
-                trusted[i] = trusted_vertices(members[i], members[0], refined[(i, 0)], settings.partial_trust_tol,
-                                              scale)
+    # partial: each part placed onto the reference by its pairwise map (the pairwise point maps project it there)
+    # and the part vertices whose near-exact pairwise image the groupwise stages keep (core.groupwise)
+    placed, trusted = [None] * n, [None] * n
+    for i in range(1, n):
+        if parts[order[i]] and (i, 0) in refined and covered.get(i) is not None:
+            scale = edge_info.get((order[i], 0), {}).get("diagnostics", {}).get("scale", 1.0)
+            placed[i] = placed_part(members[i], members[0], refined[(i, 0)], scale)
+            if last_stage != "pairwise":
+                trusted[i] = trusted_vertices(placed[i], members[0], refined[(i, 0)], settings.partial_trust_tol)
     report(1.0, "done")
 
     diagnostics = {
@@ -236,6 +237,7 @@ def refine_collection(
         _roi_functions=roi_functions,
         _covered=[None] + [covered.get(i) for i in range(1, n)],
         _trusted=trusted,
+        _placed=placed,
         _landmarks={key: value for (i, _), (ids_i, ids_0) in pair_landmarks.items() if i in position
                     for key, value in (((position[i], 0), (ids_i, ids_0)), ((0, position[i]), (ids_0, ids_i)))},
         _embeddings=embeddings,

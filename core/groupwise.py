@@ -244,26 +244,31 @@ def _targets(network, covered: dict | None) -> dict | None:
     return {(i, j): covered[i] for i, j in network if j == 0 and covered.get(i) is not None}
 
 
-def trusted_vertices(part, reference, p2p: np.ndarray, tol: float, scale: float = 1.0) -> np.ndarray:
-    """(N_part,) bool: the part's vertices whose pairwise image p2p (vertex ids on the reference) a smooth
-    deformation of the part reproduces within ``tol`` mean edge lengths of the reference. scale: the part's
-    units per reference unit (its pair's estimated scale); the part is brought to the reference's units first.
+def placed_part(part, reference, p2p: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """(N_part, 3) the part's vertices carried onto its pairwise images p2p (vertex ids on the reference) by a
+    smooth deformation, in the reference's frame and units. scale: the part's units per reference unit (its pair's
+    estimated scale); the part is brought to the reference's units first.
 
     The deformation is the rigid motion best carrying the part onto its images plus the mass-weighted
     least-squares displacement spanned by the part's first TRUST_FIELD_K eigenfunctions (as in the extrinsic
-    refinement, core.align.deform_part); it uses the maps only, no descriptor or truth. Where it lands on the
-    image the map is near-exact, and the groupwise stages keep it.
+    refinement, core.align.deform_part); it uses the maps only, no descriptor or truth.
     """
-    if tol <= 0:
-        return np.zeros(part.n, dtype=bool)
     X, Y = part.vertices / scale, reference.vertices[p2p]
     rotation, translation = rigid_fit(X, Y)
     aligned = X @ rotation.T + translation
     phi, mass = part.spectrum.evecs[:, :TRUST_FIELD_K], part.spectrum.mass
-    moved = aligned + phi @ (phi.T @ (mass[:, None] * (Y - aligned)))
+    return aligned + phi @ (phi.T @ (mass[:, None] * (Y - aligned)))
+
+
+def trusted_vertices(placed: np.ndarray, reference, p2p: np.ndarray, tol: float) -> np.ndarray:
+    """(N_part,) bool: the part's vertices whose pairwise image p2p the smooth deformation of :func:`placed_part`
+    (placed, (N_part, 3)) reproduces within ``tol`` mean edge lengths of the reference. Where it lands on the
+    image the map is near-exact, and the groupwise stages keep it."""
+    if tol <= 0:
+        return np.zeros(len(placed), dtype=bool)
     V, F = reference.vertices, reference.faces
     edge = float(np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2).mean())
-    return np.linalg.norm(moved - Y, axis=1) <= tol * edge
+    return np.linalg.norm(placed - V[p2p], axis=1) <= tol * edge
 
 
 def _local_network(local, network) -> list[int]:
@@ -297,5 +302,5 @@ def _samples(vertices: np.ndarray, settings: Settings) -> np.ndarray:
     return np.arange(len(vertices)) if picked is None else np.sort(picked)
 
 
-__all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "schedule",
-           "trusted_vertices"]
+__all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "placed_part",
+           "schedule", "trusted_vertices"]

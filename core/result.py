@@ -55,6 +55,8 @@ class CollectionResult:
     _paths: dict[tuple[int, int], list[int]] = field(default_factory=dict)
     _last_stage: str = "roi"
     _trusted: list[np.ndarray | None] = field(default_factory=list)
+    # per position: a partial scan's vertices placed onto the reference by its pairwise map (core.groupwise)
+    _placed: list[np.ndarray | None] = field(default_factory=list)
     _landmarks: dict = field(default_factory=dict)  # {(i, j) positions: (rows on i, their images on j)}
 
     @property
@@ -91,9 +93,12 @@ class CollectionResult:
 
         At "groupwise" and "roi" each vertex maps to the point of j's triangles whose interpolated latent
         embedding is nearest to its own (Ezuz & Ben-Chen 2017, named in seed §6.4; core.pointmap); the answer
-        refines vertex_map(i, j, stage), whose image is a corner of the first candidate triangles. At "initial"
-        and "pairwise", which have no embedding to interpolate, the image is the matched vertex itself (weight 1
-        on that corner of one of its faces).
+        refines vertex_map(i, j, stage), whose image is a corner of the first candidate triangles. At "pairwise"
+        between a partial scan and the reference the embedding is extrinsic: the scan placed onto the reference
+        by its pairwise map (the smooth deformation of core.groupwise.placed_part), each vertex mapping to the
+        nearest point of the other's triangles around its vertex-map image. Elsewhere at "initial" and
+        "pairwise", with no embedding to interpolate, the image is the matched vertex itself (weight 1 on that
+        corner of one of its faces).
         """
         self.vertex_map(i, j, stage)  # checks the shapes and the stage
         a, b = self._check_shape(i), self._check_shape(j)
@@ -105,6 +110,8 @@ class CollectionResult:
             _, kept, _ = self._latent_limits(a, b)
             if kept is not None:  # a kept pairwise image or a landmark's partner is that vertex itself
                 faces[kept], bary[kept] = corner_points(p2p[kept], clean_j.faces)
+        elif stage == "pairwise" and (placed := self._placement(a, b)) is not None:
+            faces, bary = point_map_from_embeddings(*placed, clean_j.faces, p2p_ij=p2p)
         else:
             faces, bary = corner_points(p2p, clean_j.faces)
         # clean faces keep the corner order of the user faces they come from
@@ -184,6 +191,15 @@ class CollectionResult:
             a, b = self._check_shape(i), self._check_shape(j)
             (p2p,) = runner.fetch([handles.pop((i, j, stage))])
             yield (i, j, stage), p2p_to_user(p2p, self._cleans[a], self._cleans[b])
+
+    def _placement(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(extrinsic embedding of a, of b) for a pair of a partial scan placed onto the reference and the
+        reference (positions), else None."""
+        for part, other in ((a, b), (b, a)):
+            if other == 0 and part < len(self._placed) and self._placed[part] is not None:
+                reference = self._cleans[0].vertices
+                return (self._placed[a], reference) if part == a else (reference, self._placed[b])
+        return None
 
     def _trusted_rows(self, i: int) -> np.ndarray | None:
         """(n_i,) bool: the vertices of part i (a position) whose pairwise image the groupwise stages keep."""

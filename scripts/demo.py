@@ -11,6 +11,10 @@ the scans as targets and run "Refine and transfer" (blocking, as in background B
   <out>/demo.blend          the scene with every output, shaded by the transferred ROI
   <out>/contact_sheet.png   Workbench render of the collection coloured by the transferred ROI
   <out>/report.json         mean geodesic ROI errors per stage per scan against the truth, ROI overlaps, timings
+Between the first run and the outputs, what an artist does next: a second ROI (the head) added to the list, a
+landmark pair picked in Edit Mode on the reference and a scan, a second run (both ROIs; the edges and stages that
+nothing changed for come from the caches), and Transfer More of a smooth gradient, interpolated through the point
+maps and, to compare, by nearest vertex (report.json: "second_run", "transfer_more").
 --from-tree loads the working tree as an extension (symlinked repository) instead of building a zip.
 """
 
@@ -31,6 +35,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 ROI_LANDMARK, ROI_AREA = "arm_l", 0.10
+HEAD_ROI = "head"  # the second ROI of the artist's iteration, around this protrusion's tip
+GRADIENT = "demo_gradient"
 STAGES = ("initial", "pairwise", "groupwise", "roi")
 
 
@@ -147,6 +153,103 @@ def roi_overlap(obj, truth_roi: np.ndarray, group: str, weight: str) -> dict:
     return {"pointwise_iou": iou(pointwise), "functional_iou": iou(values >= 0.5)}
 
 
+def artist_iteration(bpy, api, collection, objs, seconds: dict) -> dict:
+    """What an artist does next: a second ROI (the head) in the reference's list, one landmark pair picked in
+    Edit Mode on the reference and a scan (a protrusion tip both keep), and Refine and transfer again: both ROIs in
+    one run, the pairwise edges and the groupwise stage read from the caches where nothing they depend on changed.
+    Returns the figures: the run's seconds, every edge's cache status, each scan's IoU of the head ROI against
+    the truth, and how many rings from its partner the landmark is mapped."""
+    import bmesh
+
+    from core.synthetic import ball_roi_faces
+
+    ref_obj, ref = objs[0], collection.shapes[0]
+    bpy.ops.roifmap.roi_add(name=HEAD_ROI)
+    select_in_edit_mode(bpy, ref_obj, ball_roi_faces(ref.vertices, ref.faces, ref.landmarks[HEAD_ROI], ROI_AREA))
+    bpy.ops.roifmap.set_roi_from_selection()
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+    i_scan, tip = next((i, name) for i, shape in enumerate(collection.shapes[1:], start=1)
+                       for name in shape.landmarks if name in ref.landmarks)
+    scan_obj = objs[i_scan]
+    picks = {ref_obj.name: ref.landmarks[tip], scan_obj.name: collection.shapes[i_scan].landmarks[tip]}
+    for obj in bpy.context.view_layer.objects:
+        obj.select_set(obj.name in picks)
+    bpy.context.view_layer.objects.active = ref_obj
+    bpy.ops.object.mode_set(mode="EDIT")  # both meshes in Edit Mode together
+    bpy.context.tool_settings.mesh_select_mode = (True, False, False)
+    for obj in (ref_obj, scan_obj):
+        bm = bmesh.from_edit_mesh(obj.data)
+        for v in bm.verts:
+            v.select_set(v.index == picks[obj.name])
+        bm.select_flush_mode()
+        bmesh.update_edit_mesh(obj.data)
+    bpy.ops.roifmap.landmark_add()
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+    t = time.perf_counter()
+    result = bpy.ops.roifmap.refine_and_transfer("INVOKE_DEFAULT")
+    seconds["second_run"] = time.perf_counter() - t
+    if result != {"FINISHED"}:
+        raise SystemExit(f"demo: the second Refine and transfer returned {result}")
+    run = api.last_result()
+    statuses = [e["status"] for obj in objs[1:] if "roifmap_run" in obj
+                for e in json.loads(obj["roifmap_run"]).get("pairwise_edges", [])]
+    head = np.zeros(len(ref.vertices), dtype=bool)
+    head[ref.faces[ball_roi_faces(ref.vertices, ref.faces, ref.landmarks[HEAD_ROI], ROI_AREA)].ravel()] = True
+    group, weight = bpy.context.scene.roifmap.outputs().roi_outputs(HEAD_ROI)
+    iou = {obj.name: roi_overlap(obj, head[collection.truth(i, 0)], group, weight)["pointwise_iou"]
+           for i, obj in enumerate(objs[1:], start=1) if group in obj.vertex_groups}
+    image = int(run.vertex_map(run.names.index(scan_obj.name), 0, "pairwise")[picks[scan_obj.name]])
+    return {
+        "rois": api.roi_names(ref_obj),
+        "edge_statuses": {status: statuses.count(status) for status in sorted(set(statuses))},
+        "head_roi_iou": {name: round(value, 3) if value is not None else None for name, value in iou.items()},
+        "landmark": {"scan": scan_obj.name, "tip": tip, "reference_vertex": picks[ref_obj.name],
+                     "scan_vertex": picks[scan_obj.name], "mapped_to": image,
+                     "rings_from_partner": rings(ref.faces, picks[ref_obj.name], image)},
+    }
+
+
+def rings(faces: np.ndarray, a: int, b: int) -> int:
+    """Edge hops between vertices a and b of a mesh (faces (F, 3))."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import shortest_path
+
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    n = int(faces.max()) + 1
+    graph = sp.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    return int(shortest_path(graph, directed=False, unweighted=True, indices=[a])[0, b])
+
+
+def interpolated_transfer(bpy, collection, objs) -> dict:
+    """Transfer More of a smooth function of the shapes' common parameter (the x of core.synthetic's sphere
+    points, in [0, 1]) from the reference to the scans, interpolated through the point maps and by copying the
+    matched vertex's value; the mean errors against each scan's own parameter (the truth) over every scan."""
+    def gradient(shape):
+        return (shape.sphere_points[:, 0] + 1.0) / 2.0
+
+    ref_obj = objs[0]
+    attr = ref_obj.data.attributes.new(GRADIENT, "FLOAT", "POINT")
+    attr.data.foreach_set("value", gradient(collection.shapes[0]).astype(np.float32))
+    props = bpy.context.scene.roifmap
+    props.transfer_source, props.transfer_mode = GRADIENT, "REPLACE"
+    errors = {}
+    for interpolate, output in ((True, f"{GRADIENT}_interpolated"), (False, f"{GRADIENT}_nearest")):
+        props.transfer_interpolate, props.transfer_output = interpolate, output
+        if bpy.ops.roifmap.transfer_attribute() != {"FINISHED"}:
+            raise SystemExit(f"demo: Transfer More ({output}) failed")
+        per_vertex = []
+        for obj, shape in zip(objs[1:], collection.shapes[1:], strict=True):
+            if output in obj.data.attributes:
+                values = np.zeros(len(obj.data.vertices), dtype=np.float32)
+                obj.data.attributes[output].data.foreach_get("value", values)
+                per_vertex.append(np.abs(values - gradient(shape)))
+        errors[interpolate] = float(np.mean(np.concatenate(per_vertex)))
+    return {"function": "x of the sphere parameter, in [0, 1]", "interpolated_mean_error": errors[True],
+            "nearest_mean_error": errors[False], "ratio": errors[True] / errors[False]}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=REPO / "out" / "demo")
@@ -204,6 +307,9 @@ def main(argv: list[str] | None = None) -> int:
     seconds["refine_and_transfer"] = time.perf_counter() - t
     if result != {"FINISHED"}:
         raise SystemExit(f"demo: Refine and transfer returned {result}")
+    run = api.last_result()
+    iteration = artist_iteration(bpy, api, collection, objs, seconds)
+    transfer = interpolated_transfer(bpy, collection, objs)
 
     t = time.perf_counter()
     bpy.ops.roifmap.contact_sheet(filepath=str(out / "contact_sheet.png"))
@@ -211,7 +317,6 @@ def main(argv: list[str] | None = None) -> int:
     bpy.ops.roifmap.show_colormap(which="ROI")
     bpy.ops.wm.save_as_mainfile(filepath=str(out / "demo.blend"))
 
-    run = api.last_result()
     roi_vertices = np.zeros(len(ref.vertices), dtype=bool)
     roi_vertices[ref.faces[roi].ravel()] = True
     outputs = props.outputs()
@@ -250,6 +355,8 @@ def main(argv: list[str] | None = None) -> int:
         "mean_over_scans": mean,
         "scans": scans,
         "written": run.names,
+        "second_run": iteration,
+        "transfer_more": transfer,
         "seconds": seconds,
         "core_timings": diagnostics.get("timings", {}),
         "warnings": [str(w) for w in diagnostics.get("warnings", [])],
@@ -263,6 +370,12 @@ def main(argv: list[str] | None = None) -> int:
         a, b = mean["scan_to_reference"][stage], mean["reference_to_scan"][stage]
         print(f"  {stage:<10} {a:>18.4f} {b:>18.4f}")
     print(f"  refine and transfer: {seconds['refine_and_transfer']:.1f} s")
+    print(f"  second run, ROIs {' + '.join(iteration['rois'])} and a landmark pair on {iteration['landmark']['scan']}: "
+          f"{seconds['second_run']:.1f} s; pairwise edges {iteration['edge_statuses']}; head ROI IoU per scan "
+          f"{iteration['head_roi_iou']}; landmark mapped {iteration['landmark']['rings_from_partner']} rings from "
+          "its partner")
+    print(f"  Transfer More of a smooth gradient: mean error interpolated {transfer['interpolated_mean_error']:.4f}, "
+          f"nearest vertex {transfer['nearest_mean_error']:.4f} (ratio {transfer['ratio']:.2f})")
     for key in ("blend", "contact_sheet"):
         print(f"  {key}: {report['outputs'][key]}")
     print(f"  report: {out / 'report.json'}")

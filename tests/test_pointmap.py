@@ -259,6 +259,28 @@ def test_point_map_beats_vertex_map_on_a_remeshed_pair():
     assert np.mean(np.linalg.norm(points_again - points, axis=1) < 1e-9) >= 0.99
 
 
+def test_pairwise_point_maps_of_a_partial_scan_beat_its_vertex_map():
+    """A cut, remeshed scan's pairwise point map to the reference (extrinsic: the scan placed onto the reference
+    by its pairwise map) lies nearer the true surface points than its vertex map, with valid weights both ways."""
+    from core import Settings, refine_collection
+    from core.synthetic import make_collection
+
+    col = make_collection(2, 2000, seed=6, partial=True)
+    ref, scan = col.shapes
+    result = refine_collection([(s.vertices, s.faces) for s in col.shapes], np.arange(10), partial=True,
+                               settings=Settings(fit_k=20, zoomout_k_final=30), last_stage="pairwise")
+    target = true_surface_points(scan, ref)
+    vertex_error = np.linalg.norm(ref.vertices[result.vertex_map(1, 0, "pairwise")] - target, axis=1).mean()
+    face_ids, bary = result.point_map(1, 0, "pairwise")
+    points = interpolate_on_faces(ref.vertices, ref.faces, face_ids, bary)
+    point_error = np.linalg.norm(points - target, axis=1).mean()
+    assert point_error <= 0.8 * vertex_error, (point_error, vertex_error)
+    assert (bary.max(axis=1) > 1 - 1e-9).mean() < 0.2
+    face_ids, bary = result.point_map(0, 1, "pairwise")
+    assert face_ids.shape == (len(ref.vertices),) and face_ids.max() < len(scan.faces)
+    assert np.all(bary >= 0) and np.allclose(bary.sum(axis=1), 1.0)
+
+
 # ---------------------------------------------------------------------------------------------------
 # helpers and input checks
 
