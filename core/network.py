@@ -147,7 +147,8 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
     two instances the paper takes S_i as full and S_{i+1} as the part, we take the one of smaller area as the
     part (FSPM assumes the part is contained in the full shape, and a later scan can cover more); two
     instances whose coverages of the reference are not nested (Settings.partial_containment) are not matched
-    directly. cache : optional core.diskcache.DiskCache; a pair whose inputs (both clean meshes, names, the
+    directly, nor is a scan that its pair with the reference did not match (it is reported failed, not joined
+    through another scan). cache : optional core.diskcache.DiskCache; a pair whose inputs (both clean meshes, names, the
     settings of this stage, the fit's start, its landmarks) it holds is read from it instead of matched.
     landmarks : optional {(i, 0): ((l,) vertex ids on shape i, (l,) their partners on the reference)}: those pairs
     are fitted with landmark descriptors and both orientations (full shapes, core.pairwise.match_prepared) or
@@ -184,6 +185,8 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
             label = f"pairwise maps {members[b].name} <-> {members[a].name}"
             start = None
             if partial:
+                if b != 0 and any(parts[x] and x not in covered for x in (a, b)):
+                    continue  # a scan that its pair with the reference did not match: reported failed, not joined
                 if a in covered and b in covered:
                     mass_0 = members[0].spectrum.mass
                     inside = float(mass_0[covered[a] & covered[b]].sum() / mass_0[covered[a]].sum())
