@@ -17,6 +17,7 @@ from __future__ import annotations
 import bmesh
 import numpy as np
 
+from . import mesh_io
 from .report import RoifmapError, require_mesh
 
 LANDMARKS_ATTRIBUTE = "roifmap_landmarks"
@@ -26,19 +27,7 @@ REFERENCE_KEY = "roifmap_landmarks_reference"
 def _partners(obj) -> np.ndarray | None:
     """(N,) int64: per vertex of `obj`, its partner's reference vertex id + 1 (0: none), or None without pairs
     (Edit Mode: the live edit mesh)."""
-    me = obj.data
-    if obj.mode == "EDIT":
-        bm = bmesh.from_edit_mesh(me)
-        layer = bm.verts.layers.int.get(LANDMARKS_ATTRIBUTE)
-        if layer is None:
-            return None
-        return np.fromiter((v[layer] for v in bm.verts), dtype=np.int64, count=len(bm.verts))
-    attr = me.attributes.get(LANDMARKS_ATTRIBUTE)
-    if attr is None or attr.domain != "POINT" or attr.data_type != "INT":
-        return None
-    values = np.empty(len(me.vertices), dtype=np.int32)
-    attr.data.foreach_get("value", values)
-    return values.astype(np.int64)
+    return mesh_io.read_int_attribute(obj, LANDMARKS_ATTRIBUTE, "POINT")
 
 
 def _write_partners(obj, values: np.ndarray) -> None:

@@ -140,21 +140,29 @@ def selected_faces(obj) -> np.ndarray:
     return sel
 
 
-def read_roi(obj, attribute: str = ROI_ATTRIBUTE) -> np.ndarray | None:
-    """(P,) bool: the stored ROI face flags of `obj` (in `attribute`: see roi_attribute), or None if it has none."""
+def read_int_attribute(obj, name: str, domain: str) -> np.ndarray | None:
+    """(N,) int64: the INT attribute `name` of `obj` on `domain` ("POINT" or "FACE"), read from the live edit mesh
+    in Edit Mode, or None if it has none."""
     me = obj.data
     if obj.mode == "EDIT":
         bm = bmesh.from_edit_mesh(me)
-        layer = bm.faces.layers.int.get(attribute)
+        elements = bm.verts if domain == "POINT" else bm.faces
+        layer = elements.layers.int.get(name)
         if layer is None:
             return None
-        return np.fromiter((f[layer] for f in bm.faces), dtype=np.int64, count=len(bm.faces)) > 0
-    attr = me.attributes.get(attribute)
-    if attr is None or attr.domain != "FACE" or attr.data_type != "INT":
+        return np.fromiter((e[layer] for e in elements), dtype=np.int64, count=len(elements))
+    attr = me.attributes.get(name)
+    if attr is None or attr.domain != domain or attr.data_type != "INT":
         return None
-    values = np.empty(len(me.polygons), dtype=np.int32)
+    values = np.empty(len(me.vertices) if domain == "POINT" else len(me.polygons), dtype=np.int32)
     attr.data.foreach_get("value", values)
-    return values > 0
+    return values.astype(np.int64)
+
+
+def read_roi(obj, attribute: str = ROI_ATTRIBUTE) -> np.ndarray | None:
+    """(P,) bool: the stored ROI face flags of `obj` (in `attribute`: see roi_attribute), or None if it has none."""
+    flags = read_int_attribute(obj, attribute, "FACE")
+    return None if flags is None else flags > 0
 
 
 def write_roi(obj, faces: np.ndarray, attribute: str = ROI_ATTRIBUTE) -> None:

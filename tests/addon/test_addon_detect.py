@@ -13,40 +13,13 @@ from importlib import import_module
 
 import numpy as np
 import pytest
-from addon_helpers import SMALL, group_weights, point_attribute
+from addon_helpers import SMALL, add_polygons, group_weights, mesh_arrays, part_of, point_attribute, suzanne_with_ear
 
 pytestmark = pytest.mark.bpy
 
 CUT = 0.05  # the +x half keeps x > -CUT, the -x half x < CUT
 EAR_X = 0.95  # ROI faces: centre beyond this x (Suzanne's +x ear)
 TWIST = 0.25  # the full copy turns by TWIST * z radians about the z axis
-
-
-def _mesh_arrays(obj):
-    """(vertices (N, 3) local, polygons as lists of vertex ids) of a mesh object, read with the data API."""
-    me = obj.data
-    vertices = np.zeros(3 * len(me.vertices))
-    me.vertices.foreach_get("co", vertices)
-    return vertices.reshape(-1, 3), [list(p.vertices) for p in me.polygons]
-
-
-def _part(vertices, polygons, keep_vertex):
-    """The polygons all of whose vertices `keep_vertex` (N,) bool keeps, on their own vertices:
-    (vertices, polygons, kept ids (M,) into the input's vertices)."""
-    keep = [p for p in polygons if keep_vertex[p].all()]
-    kept = np.unique(np.concatenate([np.asarray(p) for p in keep]))
-    new = np.full(len(vertices), -1)
-    new[kept] = np.arange(len(kept))
-    return vertices[kept], [new[p].tolist() for p in keep], kept
-
-
-def _add_polygons(bpy, name, vertices, polygons):
-    me = bpy.data.meshes.new(name)
-    me.from_pydata(np.asarray(vertices).tolist(), [], polygons)
-    me.update()
-    obj = bpy.data.objects.new(name, me)
-    bpy.context.scene.collection.objects.link(obj)
-    return obj
 
 
 def _twisted(vertices):
@@ -88,24 +61,13 @@ def default_run(addon, api, tmp_path_factory):
     import bpy
 
     bpy.ops.wm.read_homefile(use_empty=True)
-    bpy.ops.mesh.primitive_monkey_add()
-    ref = bpy.context.active_object
-    ref.name = "suzanne"
-    modifier = ref.modifiers.new("subdivision", "SUBSURF")
-    modifier.levels = 1
-    bpy.ops.object.modifier_apply(modifier=modifier.name)
-    vertices, polygons = _mesh_arrays(ref)
-    centres = np.array([vertices[p].mean(axis=0) for p in polygons])
-    flags = (centres[:, 0] > EAR_X).astype(np.int32)
-    ref.data.attributes.new("roifmap_roi_faces", "INT", "FACE").data.foreach_set("value", flags)
-    roi_vertices = np.zeros(len(vertices), dtype=bool)
-    roi_vertices[np.concatenate([p for p, f in zip(polygons, flags, strict=True) if f])] = True
+    ref, vertices, polygons, roi_vertices = suzanne_with_ear(bpy, EAR_X)
 
-    ear_v, ear_p, ear_kept = _part(vertices, polygons, vertices[:, 0] > -CUT)
-    other_v, other_p, other_kept = _part(vertices, polygons, vertices[:, 0] < CUT)
-    ear_half = _add_polygons(bpy, "ear_half", ear_v, ear_p)
-    other_half = _add_polygons(bpy, "other_half", other_v, other_p)
-    full = _add_polygons(bpy, "twisted", _twisted(vertices), polygons)
+    ear_v, ear_p, ear_kept = part_of(vertices, polygons, vertices[:, 0] > -CUT)
+    other_v, other_p, other_kept = part_of(vertices, polygons, vertices[:, 0] < CUT)
+    ear_half = add_polygons(bpy, "ear_half", ear_v, ear_p)
+    other_half = add_polygons(bpy, "other_half", other_v, other_p)
+    full = add_polygons(bpy, "twisted", _twisted(vertices), polygons)
     bpy.ops.object.select_all(action="DESELECT")
     props = bpy.context.scene.roifmap
     props.reference = ref
@@ -190,16 +152,10 @@ def test_each_targets_kind_is_detected_recorded_and_shown(default_run):
 def _small_scene(bpy, api):
     """A reference (Suzanne as added, 507 vertices: quick runs; the faces of its +x ear the ROI), its +x half and a
     twisted full copy, in Object Mode."""
-    bpy.ops.mesh.primitive_monkey_add()
-    ref = bpy.context.active_object
-    ref.name = "suzanne"
-    vertices, polygons = _mesh_arrays(ref)
-    centres = np.array([vertices[p].mean(axis=0) for p in polygons])
-    ref.data.attributes.new("roifmap_roi_faces", "INT", "FACE").data.foreach_set(
-        "value", (centres[:, 0] > 0.8).astype(np.int32))
-    half_v, half_p, _ = _part(vertices, polygons, vertices[:, 0] > -CUT)
-    half = _add_polygons(bpy, "half", half_v, half_p)
-    full = _add_polygons(bpy, "copy", _twisted(vertices), polygons)
+    ref, vertices, polygons, _ = suzanne_with_ear(bpy, 0.8, levels=0)
+    half_v, half_p, _ = part_of(vertices, polygons, vertices[:, 0] > -CUT)
+    half = add_polygons(bpy, "half", half_v, half_p)
+    full = add_polygons(bpy, "copy", _twisted(vertices), polygons)
     return ref, half, full
 
 
@@ -207,16 +163,16 @@ def test_the_kind_is_detected_in_any_unit_and_at_any_resolution(bpy, api):
     """Halves (with or without the ear, at object scale 2.5, in mm) are partial; full copies (twisted, scaled,
     subdivided once more: another resolution of the same surface) are full."""
     ref, half, full = _small_scene(bpy, api)
-    vertices, polygons = _mesh_arrays(ref)
-    other_v, other_p, _ = _part(vertices, polygons, vertices[:, 0] < CUT)
-    _add_polygons(bpy, "other", other_v, other_p)
-    scaled = _add_polygons(bpy, "half_x2.5", *_mesh_arrays(half))  # object scale: the run reads world space
+    vertices, polygons = mesh_arrays(ref)
+    other_v, other_p, _ = part_of(vertices, polygons, vertices[:, 0] < CUT)
+    add_polygons(bpy, "other", other_v, other_p)
+    scaled = add_polygons(bpy, "half_x2.5", *mesh_arrays(half))  # object scale: the run reads world space
     scaled.scale = (2.5, 2.5, 2.5)
-    half_v, half_p = _mesh_arrays(half)
-    _add_polygons(bpy, "half_mm", 1000.0 * half_v + [300.0, -200.0, 50.0], half_p)
-    big = _add_polygons(bpy, "copy_x2.5", *_mesh_arrays(full))
+    half_v, half_p = mesh_arrays(half)
+    add_polygons(bpy, "half_mm", 1000.0 * half_v + [300.0, -200.0, 50.0], half_p)
+    big = add_polygons(bpy, "copy_x2.5", *mesh_arrays(full))
     big.scale = (2.5, 2.5, 2.5)
-    fine = _add_polygons(bpy, "copy_fine", vertices, polygons)
+    fine = add_polygons(bpy, "copy_fine", vertices, polygons)
     modifier = fine.modifiers.new("subdivision", "SUBSURF")
     modifier.levels = 1
     bpy.context.view_layer.objects.active = fine

@@ -15,7 +15,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from addon_helpers import SMALL, group_weights, point_attribute
+from addon_helpers import SMALL, add_polygons, group_weights, mesh_arrays, point_attribute, suzanne_with_ear
 
 pytestmark = pytest.mark.bpy
 
@@ -27,44 +27,9 @@ STAGES = ("initial", "pairwise", "groupwise", "roi")
 LANDMARK_DIRECTIONS = np.array([[1.0, 0.0, 0.0], [0.5, -0.3, 0.8], [0.4, -0.8, -0.45]])
 
 
-def _mesh_arrays(obj):
-    """(vertices (N, 3) local, polygons as lists of vertex ids) of a mesh object, read with the data API."""
-    me = obj.data
-    vertices = np.zeros(3 * len(me.vertices))
-    me.vertices.foreach_get("co", vertices)
-    return vertices.reshape(-1, 3), [list(p.vertices) for p in me.polygons]
-
-
-def _add_polygons(bpy, name, vertices, polygons):
-    me = bpy.data.meshes.new(name)
-    me.from_pydata(np.asarray(vertices).tolist(), [], polygons)
-    me.update()
-    obj = bpy.data.objects.new(name, me)
-    bpy.context.scene.collection.objects.link(obj)
-    return obj
-
-
-def _suzanne(bpy):
-    """The reference (Suzanne subdivided once, its ear's faces stored as the ROI), its vertices, polygons and ROI
-    vertices (N,) bool."""
-    bpy.ops.mesh.primitive_monkey_add()
-    ref = bpy.context.active_object
-    ref.name = "suzanne"
-    modifier = ref.modifiers.new("subdivision", "SUBSURF")
-    modifier.levels = 1
-    bpy.ops.object.modifier_apply(modifier=modifier.name)
-    vertices, polygons = _mesh_arrays(ref)
-    centres = np.array([vertices[p].mean(axis=0) for p in polygons])
-    flags = (centres[:, 0] > EAR_X).astype(np.int32)
-    ref.data.attributes.new("roifmap_roi_faces", "INT", "FACE").data.foreach_set("value", flags)
-    roi = np.zeros(len(vertices), dtype=bool)
-    roi[np.concatenate([p for p, f in zip(polygons, flags, strict=True) if f])] = True
-    return ref, vertices, polygons, roi
-
-
 def _mirrored(bpy, name, vertices, polygons, shift=(3.0, 0.0, 0.0)):
     """The mesh mirrored (x -> -x, polygons reversed), its vertex ids kept, moved aside by `shift`."""
-    return _add_polygons(bpy, name, vertices * MIRROR + np.asarray(shift), [p[::-1] for p in polygons])
+    return add_polygons(bpy, name, vertices * MIRROR + np.asarray(shift), [p[::-1] for p in polygons])
 
 
 def _landmarks(vertices) -> np.ndarray:
@@ -126,7 +91,7 @@ class _Recorder:
 @pytest.fixture
 def pair_scene(bpy):
     """The reference, two mirrored targets in the list and an object outside it, in Object Mode."""
-    ref, vertices, polygons, _ = _suzanne(bpy)
+    ref, vertices, polygons, _ = suzanne_with_ear(bpy, EAR_X)
     first = _mirrored(bpy, "mirror_a", vertices, polygons)
     second = _mirrored(bpy, "mirror_b", vertices, polygons, shift=(-3.0, 0.0, 0.0))
     stranger = _mirrored(bpy, "stranger", vertices, polygons, shift=(0.0, 3.0, 0.0))
@@ -251,7 +216,7 @@ def test_a_pair_whose_vertex_no_longer_exists_is_reported_and_skipped(bpy, api, 
     bm.to_mesh(ref.data)
     bm.free()
     # a target's pairs picked against another reference mesh are left out too
-    other = _mirrored(bpy, "other_reference", *_mesh_arrays(ref), shift=(0.0, -3.0, 0.0))
+    other = _mirrored(bpy, "other_reference", *mesh_arrays(ref), shift=(0.0, -3.0, 0.0))
     api.add_landmark_pair(other, second, 3, 4)
     job = api.prepare(ref, [first, second], partial=False)
     assert job.landmarks == {"mirror_a": [[3, 4]]}
@@ -268,7 +233,7 @@ def mirrored_runs(addon, api):
     import bpy
 
     bpy.ops.wm.read_homefile(use_empty=True)
-    ref, vertices, polygons, roi = _suzanne(bpy)
+    ref, vertices, polygons, roi = suzanne_with_ear(bpy, EAR_X)
     full = _mirrored(bpy, "mirror", vertices, polygons)
     keep = [p for p in polygons if (vertices[p, 0] > CUT_X).all()]
     kept = np.unique(np.concatenate([np.asarray(p) for p in keep]))
@@ -347,7 +312,7 @@ def test_the_worker_process_receives_the_pairs(bpy, api):
     mirrored reference's ear lands on its own ear."""
     import time
 
-    ref, vertices, polygons, roi = _suzanne(bpy)
+    ref, vertices, polygons, roi = suzanne_with_ear(bpy, EAR_X)
     mirror = _mirrored(bpy, "mirror", vertices, polygons)
     lm = _landmarks(vertices)
     for r in lm:

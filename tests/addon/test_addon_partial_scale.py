@@ -10,38 +10,12 @@ import json
 
 import numpy as np
 import pytest
-from addon_helpers import SMALL, add_mesh, group_weights
+from addon_helpers import SMALL, add_mesh, add_polygons, group_weights, part_of, suzanne_with_ear
 
 pytestmark = pytest.mark.bpy
 
 CUT_X = -0.05  # the plane keeping the +x half
 EAR_X = 0.95  # ROI faces: centre beyond this x (Suzanne's +x ear)
-
-
-def _mesh_arrays(obj):
-    """(vertices (N, 3) local, polygons as lists of vertex ids) of a mesh object, read with the data API."""
-    me = obj.data
-    vertices = np.zeros(3 * len(me.vertices))
-    me.vertices.foreach_get("co", vertices)
-    return vertices.reshape(-1, 3), [list(p.vertices) for p in me.polygons]
-
-
-def _half_copy(vertices, polygons):
-    """The polygons whose vertices all lie beyond CUT_X, on their own vertices: (vertices, polygons, kept ids)."""
-    keep = [p for p in polygons if (vertices[p, 0] > CUT_X).all()]
-    kept = np.unique(np.concatenate([np.asarray(p) for p in keep]))
-    new = np.full(len(vertices), -1)
-    new[kept] = np.arange(len(kept))
-    return vertices[kept], [new[p].tolist() for p in keep], kept
-
-
-def _add_polygons(bpy, name, vertices, polygons):
-    me = bpy.data.meshes.new(name)
-    me.from_pydata(np.asarray(vertices).tolist(), [], polygons)
-    me.update()
-    obj = bpy.data.objects.new(name, me)
-    bpy.context.scene.collection.objects.link(obj)
-    return obj
 
 
 @pytest.fixture(scope="module")
@@ -51,24 +25,13 @@ def suzanne_run(addon, api):
     import bpy
 
     bpy.ops.wm.read_homefile(use_empty=True)
-    bpy.ops.mesh.primitive_monkey_add()
-    ref = bpy.context.active_object
-    ref.name = "suzanne"
-    modifier = ref.modifiers.new("subdivision", "SUBSURF")
-    modifier.levels = 1
-    bpy.ops.object.modifier_apply(modifier=modifier.name)
-    vertices, polygons = _mesh_arrays(ref)
-    centres = np.array([vertices[p].mean(axis=0) for p in polygons])
-    flags = (centres[:, 0] > EAR_X).astype(np.int32)
-    ref.data.attributes.new("roifmap_roi_faces", "INT", "FACE").data.foreach_set("value", flags)
-    roi_vertices = np.zeros(len(vertices), dtype=bool)
-    roi_vertices[np.concatenate([p for p, f in zip(polygons, flags, strict=True) if f])] = True
+    ref, vertices, polygons, roi_vertices = suzanne_with_ear(bpy, EAR_X)
 
-    half_v, half_p, kept = _half_copy(vertices, polygons)
-    half = _add_polygons(bpy, "half", half_v, half_p)
-    scaled = _add_polygons(bpy, "half_x2.5", half_v, half_p)
+    half_v, half_p, kept = part_of(vertices, polygons, vertices[:, 0] > CUT_X)
+    half = add_polygons(bpy, "half", half_v, half_p)
+    scaled = add_polygons(bpy, "half_x2.5", half_v, half_p)
     scaled.scale = (2.5, 2.5, 2.5)  # object scale: the run reads world coordinates
-    mm = _add_polygons(bpy, "half_mm", 1000.0 * half_v + np.array([300.0, -200.0, 50.0]), half_p)
+    mm = add_polygons(bpy, "half_mm", 1000.0 * half_v + np.array([300.0, -200.0, 50.0]), half_p)
     bpy.ops.mesh.primitive_torus_add(major_radius=1.0, minor_radius=0.35)
     torus = bpy.context.active_object
     torus.name = "torus"
