@@ -101,6 +101,7 @@ def refine_collection(
 
     t = time.perf_counter()
     runner = runner or InProcess()
+    disk = _disk_cache(cache)
     handles = [runner.share(shape, f"mesh-{i}") for i, shape in enumerate(shapes)]
     tasks = [Task(prepare_task, (handles[i], names[i], settings, _eigs(settings, parts[i])), f"shape-{i}",
                   f"spectrum of {names[i]}") for i in range(n)]
@@ -129,7 +130,7 @@ def refine_collection(
     if initial_maps is None:
         edges = [(i, j) for i, j in network_edges(n) if i in members and j in members]
         initial, refined, covered, edge_info = match_network(members, prepared_handles, edges, parts, settings,
-                                                             runner, report, warnings, _disk_cache(cache),
+                                                             runner, report, warnings, disk,
                                                              pair_landmarks)
     else:
         edge_info = {}
@@ -187,8 +188,9 @@ def refine_collection(
         t = time.perf_counter()
         report(0.9, "consistent refinement")
         parts_in = [parts[i] for i in order]
-        disk = _disk_cache(cache) if initial_maps is None else None
-        key = None if disk is None else _groupwise_key(members, names_in, parts_in, pair_landmarks, settings)
+        # given initial maps are not cached: neither is what follows from them
+        cached = disk is not None and initial_maps is None
+        key = _groupwise_key(members, names_in, parts_in, pair_landmarks, settings) if cached else None
         held = None if key is None else disk.load(key)
         stages = consistent_stages(members, refined, local, parts_in, settings, last_stage, roi_share, warnings,
                                    covered, lambda f, m: report(0.9 + 0.1 * f, m),

@@ -626,8 +626,8 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b"), landmarks=None,
     steered = None
     if landmarks is not None:
         lm_a, lm_b = clean_a.from_user[landmarks[0]], clean_b.from_user[landmarks[1]]
-        steered = steer_part(Va, Fa, descr_a, Vb, descr_b, est.samples, (lm_a, lm_b), radius=radius, tol=tol,
-                             unit=spec_b.scale, settings=settings, name=names[0])
+        steered = steer_part(Va, Fa, descr_a, descr_nn, Vb, descr_b, est.samples, (lm_a, lm_b), radius=radius,
+                             tol=tol, unit=spec_b.scale, settings=settings, name=names[0])
         Va, Fa, descr_a, descr_nn = steered.vertices, steered.faces, steered.descriptors, steered.descr_nn
     timings["descriptors"] = time.perf_counter() - t - timings["scale"]
 

@@ -61,6 +61,7 @@ def steer_part(
     vertices_m: np.ndarray,
     faces_m: np.ndarray,
     descr_m: np.ndarray,
+    descr_nn_m: np.ndarray,
     vertices_n: np.ndarray,
     descr_n: np.ndarray,
     samples: np.ndarray,
@@ -72,8 +73,9 @@ def steer_part(
     settings: Settings,
     name: str = "part",
 ) -> SteeredPart:
-    """The part M (vertices_m (N_M, 3) in N's units, faces_m, its SHOT descr_m) as it is or reflected, whichever
-    its landmarks agree with, against the full shape N (vertices_n, its SHOT descr_n (N_N, q)).
+    """The part M (vertices_m (N_M, 3) in N's units, faces_m, its SHOT descr_m and their nearest descriptors on N,
+    descr_nn_m (N_M,)) as it is or reflected, whichever its landmarks agree with, against the full shape N
+    (vertices_n, its SHOT descr_n (N_N, q)).
 
     landmarks: ((l,) vertex ids on M, (l,) their partners on N), clean ids. samples (s,): the part vertices whose
     SHOT matches feed RANSAC (inlier distance ``tol``; a landmark is carried within LANDMARK_TOL * ``unit``, unit =
@@ -83,8 +85,11 @@ def steer_part(
     tried = {}
     for reversing in (False, True):
         V, F = reflected(vertices_m, faces_m) if reversing else (vertices_m, faces_m)
-        descr = shot(V, F, radius=radius, n_bins=settings.shot_bins, name=name) if reversing else descr_m
-        nn = descriptor_nn_map(descr, descr_n)
+        if reversing:
+            descr = shot(V, F, radius=radius, n_bins=settings.shot_bins, name=name)
+            nn = descriptor_nn_map(descr, descr_n)
+        else:
+            descr, nn = descr_m, descr_nn_m
         *motion, carried = ransac_with_landmarks(V[samples], vertices_n[nn[samples]], V[lm_m], vertices_n[lm_n],
                                                  tol, LANDMARK_TOL * unit, seed=settings.seed)
         tried[reversing] = (SteeredPart(reversing, V, F, descr, nn, tuple(motion), {}, {}), int(carried.sum()))

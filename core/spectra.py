@@ -165,7 +165,8 @@ def _solve_eigs(L: sp.csr_matrix, mass: np.ndarray, k: int, sigma: float, name: 
     last_error: Exception | None = None
     for s in (sigma, 10 * sigma, 0.1 * sigma):
         try:
-            # COLAMD, not MMD_AT_PLUS_A: the latter has less fill but its ordering takes minutes at 20k vertices
+            # COLAMD, not _factor's symmetric mode (half the fill, 2-3x faster solves): the exact spectra, and every
+            # result and cache entry built on them, keep their last bits
             lu = sla.splu(sp.csc_matrix(L - s * sp.diags(mass)), permc_spec="COLAMD")
             op = sla.LinearOperator(L.shape, matvec=lambda x, lu=lu: root * lu.solve(root * x), dtype=np.float64)
             evals, psi = sla.eigsh(scaled, k=k, sigma=s, which="LM", OPinv=op, tol=1e-10, v0=v0)

@@ -161,7 +161,7 @@ def _solve_first(core, shapes, roi_triangles, *, partial, settings, names, progr
         if _is_partial(partial, i):
             stage = point_stages[i] if point_stages is not None else "pairwise"
             confidence[result.names[i]] = _confidence(core, shapes, i, out[f"map_i0_{stage}_{i}"], settings,
-                                                      result.names)
+                                                      result.names, _pairwise_confidence(result, i, stage))
     if point_stages is not None:
         faces, bary = result.point_map(0, 0, point_stages[0])
         out["point_face_0"], out["point_bary_0"] = np.asarray(faces, np.int64), np.asarray(bary, np.float64)
@@ -175,12 +175,22 @@ def _is_partial(partial, i: int) -> bool:
     return bool(partial[i]) if isinstance(partial, (list, tuple)) else bool(partial)
 
 
-def _confidence(core, shapes, i: int, p2p_i0, settings, names) -> dict:
+def _pairwise_confidence(result, i: int, stage: str) -> dict | None:
+    """The confidence the core's partial match computed for the pairwise map i -> reference (its edge's
+    diagnostics), when that is the written map; else None."""
+    if stage != "pairwise":
+        return None
+    edge = next((e for e in result.diagnostics.get("pairwise_edges", []) if e["shapes"] == [i, 0]), None)
+    return None if edge is None else edge.get("diagnostics", {}).get("confidence_info")
+
+
+def _confidence(core, shapes, i: int, p2p_i0, settings, names, known: dict | None = None) -> dict:
     """The core's data-free confidence of the written map of partial shape i to the reference
-    (core.partial.user_map_confidence) with its verdict ("ok", "suspect", "failed") and the reason."""
+    (core.partial.user_map_confidence; `known`: the one its match already computed for that map) with its verdict
+    ("ok", "suspect", "failed") and the reason."""
     try:
-        info = core.partial.user_map_confidence(shapes[i], shapes[0], p2p_i0, settings=settings,
-                                                names=(names[i], names[0]))
+        info = known or core.partial.user_map_confidence(shapes[i], shapes[0], p2p_i0, settings=settings,
+                                                         names=(names[i], names[0]))
     except (ValueError, RuntimeError) as exc:  # the maps are written as they are; the report says it is unchecked
         return {"confidence": None, "verdict": "suspect", "reason": f"{names[i]}: its match could not be checked "
                 f"({exc})"}
