@@ -30,7 +30,7 @@ from .network import (
     refine_given,
     renumbered,
 )
-from .pairwise import prepare_shape
+from .pairwise import prepare_shape, shape_sampling
 from .result import STAGES, CollectionResult
 from .roi import RoiError, band_size, faces_inside, reference_roi, shape_local_harmonics, transfer_roi
 from .settings import Settings
@@ -117,10 +117,11 @@ def refine_collection(
         warnings.extend(value[0].notes)
     area_0 = prepared[0][1].scale ** 2
     members = {
-        i: Member(names[i], c.vertices, c.faces, c.report, spec, (spec.scale**2 / area_0) if parts[i] else 1.0)
-        for i, (c, spec) in prepared.items()
+        i: Member(names[i], c.vertices, c.faces, c.report, spec, (spec.scale**2 / area_0) if parts[i] else 1.0,
+                  sampling)
+        for i, (c, spec, sampling) in prepared.items()
     }
-    cleans = {i: c for i, (c, _) in prepared.items()}
+    cleans = {i: c for i, (c, _, _) in prepared.items()}
     prepared_handles = {i: prepared_handles[i] for i in prepared}
     roi_0 = reference_roi(roi_faces, members[0], cleans[0])
     pair_landmarks = _clean_landmarks(landmarks, cleans, names, initial_maps is not None)
@@ -246,21 +247,24 @@ def refine_collection(
         _cleans=cleans,
         _paths=paths,
         _last_stage=last_stage,
+        _searches=[None if m.sampling is None else m.sampling.search for m in members],
     )
 
 
 def prepare_task(shape, name: str, settings: Settings, n_eigs: int):
-    """(CleanMesh, Spectrum) of one input shape, or Failure when it is not a usable mesh (MeshError)."""
+    """(CleanMesh, Spectrum, core.pairwise.Sampling) of one input shape, or Failure when it is not a usable mesh
+    (MeshError)."""
     try:
-        return prepare_shape(shape, name, settings, n_eigs)
+        clean, spec = prepare_shape(shape, name, settings, n_eigs)
     except MeshError as exc:
         return Failure(str(exc))
+    return clean, spec, shape_sampling(clean.vertices, clean.faces, spec.mass, settings)
 
 
 def lmh_task(prepared, name: str, roi: np.ndarray, settings: Settings, k_global: int) -> tuple[LocalHarmonics | None,
                                                                                                   dict]:
     """core.roi.shape_local_harmonics of one prepared shape (its ratio plays no part there)."""
-    clean, spec = prepared
+    clean, spec, _ = prepared
     return shape_local_harmonics(Member(name, clean.vertices, clean.faces, clean.report, spec, 1.0), roi, settings,
                                  k_global)
 

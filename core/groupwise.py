@@ -29,8 +29,8 @@ from .align import rigid_fit
 from .cclb import CCLB, consistent_latent_basis
 from .maps import fm_from_p2p
 from .network import cclb_edges, reaching
-from .nn import nearest_neighbors
-from .pairwise import zoomout_samples
+from .pairwise import shape_sampling
+from .recovery import nearest_vertices
 from .roi import support
 from .sampling import farthest_point_sampling
 from .settings import Settings
@@ -90,6 +90,7 @@ def consistent_zoomout(
     local: LocalBasis | None = None,
     beta: float = 1.0,
     targets: dict | None = None,
+    searches: list | None = None,
     progress=None,
 ) -> ConsistentMaps:
     """Multiscale consistent refinement of a network of vertex maps on samples.
@@ -100,7 +101,8 @@ def consistent_zoomout(
     sizes. ratio : latent size m = max(1, int(ratio * k)) (pyFM's cclb_ratio). weights : CCLB edge weights.
     local : the roi stage's localized harmonics (None: global only); beta weights their block.
     targets : optional {(i, j): (N_j,) bool}, the vertices of j that may be images of the edge (i, j) (the part
-    of j a partial shape i covers). progress : optional callable(k) after each size.
+    of j a partial shape i covers). searches : optional n search indices (core.recovery; None entries: exhaustive)
+    for the images. progress : optional callable(k) after each size.
     """
     n = len(evecs)
     maps = {e: np.asarray(p, dtype=np.int64) for e, p in maps.items()}
@@ -124,7 +126,8 @@ def consistent_zoomout(
             emb = [np.hstack([e, beta * blocks.get(i, np.zeros((len(e), local.m)))]) for i, e in enumerate(emb)]
             emb_all = [np.hstack([e, beta * (local.evecs[i] @ Z[i] if i in Z else np.zeros((len(e), local.m)))])
                        for i, e in enumerate(emb_all)]
-        maps = {(i, j): _image_map(emb[i], emb_all[j], None if targets is None else targets.get((i, j)))
+        maps = {(i, j): nearest_vertices(emb_all[j], emb[i], None if searches is None else searches[j],
+                                         None if targets is None else targets.get((i, j)))
                 for (i, j) in maps}
         if progress is not None:
             progress(k)
@@ -143,14 +146,6 @@ def _local_step(local: LocalBasis, local_rows: dict, maps: dict, weights):
     cclb = consistent_latent_basis(fms, [local.evals[i] for i in shapes], local.m, weights=weights)
     Z = {i: cclb.Y[index[i]] for i in shapes}
     return Z, cclb, {i: local_rows[i] @ Z[i] for i in shapes}
-
-
-def _image_map(emb_i: np.ndarray, emb_j: np.ndarray, allowed: np.ndarray | None) -> np.ndarray:
-    """(s_i,) vertex ids on j: the vertex of j (among ``allowed`` (N_j,) ones) with the nearest embedding."""
-    if allowed is None or not allowed.any():
-        return nearest_neighbors(emb_j, emb_i)
-    ids = np.flatnonzero(allowed)
-    return ids[nearest_neighbors(emb_j[ids], emb_i)]
 
 
 @dataclass(frozen=True)
@@ -189,7 +184,8 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
                      settings.cclb_step)
     evecs = [m.spectrum.evecs[:, :k_final] / np.sqrt(m.ratio) for m in members]
     evals = [m.spectrum.evals[:k_final] / m.ratio for m in members]
-    samples = [_samples(m.vertices, settings) for m in members]
+    samples = [_samples(m, settings) for m in members]
+    searches = [None if m.sampling is None else m.sampling.search for m in members]
     network = cclb_edges(refined, members, parts)
     start = {(i, j): refined.on((i, j), samples[i]) for i, j in network}
     # the roi stage's sizes follow the groupwise stage's in the progress fraction
@@ -206,7 +202,7 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
     if global_latent is None:
         run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
                                  weights=settings.cycle_weights, targets=_targets(network, covered),
-                                 progress=lambda k: step(k, "groupwise"))
+                                 searches=searches, progress=lambda k: step(k, "groupwise"))
         global_latent, cclb = run.Y, run.cclb
     embeddings = {"groupwise": [e @ y for e, y in zip(evecs, global_latent, strict=True)]}
     if last_stage != "roi":
@@ -228,7 +224,8 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
     beta = (settings.latent_beta_partial if partial else settings.latent_beta) * np.sqrt(roi_share)
     roi_run = consistent_zoomout(evecs, evals, samples_roi, start, roi_sizes,
                                  ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta,
-                                 targets=_targets(network, covered), progress=lambda k: step(k, "roi"))
+                                 targets=_targets(network, covered), searches=searches,
+                                 progress=lambda k: step(k, "roi"))
     embeddings["roi"] = [
         np.hstack([e[:, :roi_run.k] @ y,
                    beta * (basis.evecs[i] @ roi_run.Z[i] if i in basis.evecs else np.zeros((len(e), basis.m)))])
@@ -296,10 +293,10 @@ def _local_basis(members, local, with_roi, samples, settings: Settings) -> tuple
     return basis, samples_roi
 
 
-def _samples(vertices: np.ndarray, settings: Settings) -> np.ndarray:
+def _samples(member, settings: Settings) -> np.ndarray:
     """(s,) sorted vertex ids the consistent refinement runs on: ZoomOut's samples, or every vertex."""
-    picked = zoomout_samples(vertices, settings)
-    return np.arange(len(vertices)) if picked is None else np.sort(picked)
+    sampling = member.sampling or shape_sampling(member.vertices, member.faces, member.spectrum.mass, settings)
+    return np.arange(member.n) if sampling.samples is None else np.sort(sampling.samples)
 
 
 __all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "placed_part",

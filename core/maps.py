@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .nn import nearest_neighbors
+from .recovery import SearchIndex, nearest_vertices
 
 
 def fm_from_p2p(p2p_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, mass_2: np.ndarray | None) -> np.ndarray:
@@ -44,17 +44,19 @@ def fm_from_p2p_weighted(
     return np.linalg.solve(weighted.T @ evecs_2, weighted.T @ evecs_1[p2p_21])
 
 
-def p2p_from_fm(fm_12: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *, adjoint: bool = False) -> np.ndarray:
+def p2p_from_fm(fm_12: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *, adjoint: bool = False,
+                search_1: SearchIndex | None = None) -> np.ndarray:
     """Vertex map 2 -> 1 recovered from the functional map 1 -> 2 (seed Eq. 3).
 
     fm_12 : (k2, k1); evecs_1 : (n1, >=k1); evecs_2 : (n2, >=k2). Returns p2p_21 (n2,) with values in [0, n1):
     for every row of evecs_2 the nearest row of evecs_1 fm_12^T (rows are unweighted, dossier §0.2).
-    ``adjoint=True`` compares evecs_2 fm_12 against evecs_1 instead.
+    ``adjoint=True`` compares evecs_2 fm_12 against evecs_1 instead. search_1 : shape 1's search index
+    (core.recovery; None: the exhaustive search).
     """
     k2, k1 = fm_12.shape
     if adjoint:
-        return nearest_neighbors(evecs_1[:, :k1], evecs_2[:, :k2] @ fm_12)
-    return nearest_neighbors(evecs_1[:, :k1] @ fm_12.T, evecs_2[:, :k2])
+        return nearest_vertices(evecs_1[:, :k1], evecs_2[:, :k2] @ fm_12, search_1)
+    return nearest_vertices(evecs_1[:, :k1] @ fm_12.T, evecs_2[:, :k2], search_1)
 
 
 def invert_p2p(

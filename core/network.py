@@ -20,7 +20,7 @@ from .diskcache import content_key
 from .executor import Failure, Task
 from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import MeshReport, p2p_from_user
-from .pairwise import PairMaps, PreparedShape, match_prepared, prepare_full_shape, weighted_samples
+from .pairwise import PairMaps, PreparedShape, Sampling, match_prepared, prepare_full_shape
 from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings, match_partial
 from .settings import Settings
 from .spectra import Spectrum
@@ -38,6 +38,7 @@ class Member:
     In a partial collection every shape is expressed in the units of the unit-area reference (its
     spectrum rescaled by ``ratio`` = area_i / area_0), so functional maps between parts and the full shape
     keep their slanted, norm-preserving structure; in a full collection ``ratio`` is 1 (unit area each).
+    ``sampling`` : the shape's vertex samples and search index (core.pairwise.shape_sampling).
     """
 
     name: str
@@ -46,6 +47,7 @@ class Member:
     report: MeshReport
     spectrum: Spectrum
     ratio: float
+    sampling: Sampling | None = None
 
     @property
     def n(self) -> int:
@@ -69,16 +71,16 @@ class EdgeMaps:
 
     def __init__(self):
         self._dense: dict[tuple[int, int], np.ndarray] = {}
-        self._pending: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._pending: dict[tuple[int, int], tuple] = {}
         self._sampled: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def __setitem__(self, key, p2p_ij: np.ndarray) -> None:
         self._dense[key] = p2p_ij
 
-    def add_sampled(self, key, fm_ji, evecs_j, evecs_i, samples_i, p2p_samples) -> None:
+    def add_sampled(self, key, fm_ji, evecs_j, evecs_i, samples_i, p2p_samples, search_j=None) -> None:
         """Edge i -> j as fm_ji (k, k) with the bases it maps (evecs_j (n_j, >=k), evecs_i (n_i, >=k)) and its
-        vertex map on samples_i (s,): p2p_samples (s,) vertex ids on j."""
-        self._pending[key] = (fm_ji, evecs_j, evecs_i)
+        vertex map on samples_i (s,): p2p_samples (s,) vertex ids on j; search_j : j's search index or None."""
+        self._pending[key] = (fm_ji, evecs_j, evecs_i, search_j)
         self._sampled[key] = (samples_i, p2p_samples)
 
     def __contains__(self, key) -> bool:
@@ -93,8 +95,8 @@ class EdgeMaps:
     def __getitem__(self, key) -> np.ndarray:
         """(n_i,) the dense vertex map i -> j (recovered now if it was kept as a functional map)."""
         if key in self._pending:
-            fm_ji, evecs_j, evecs_i = self._pending.pop(key)
-            self._dense[key] = p2p_from_fm(fm_ji, evecs_j, evecs_i)
+            fm_ji, evecs_j, evecs_i, search_j = self._pending.pop(key)
+            self._dense[key] = p2p_from_fm(fm_ji, evecs_j, evecs_i, search_1=search_j)
         return self._dense[key]
 
     def on(self, key, rows: np.ndarray) -> np.ndarray:
@@ -116,8 +118,8 @@ class EdgeMaps:
     def at(self, key, rows: np.ndarray) -> np.ndarray:
         """(r,) the vertex map i -> j at the vertices ``rows`` of i, without recovering it elsewhere."""
         if key in self._pending:
-            fm_ji, evecs_j, evecs_i = self._pending[key]
-            return p2p_from_fm(fm_ji, evecs_j, evecs_i[rows])
+            fm_ji, evecs_j, evecs_i, search_j = self._pending[key]
+            return p2p_from_fm(fm_ji, evecs_j, evecs_i[rows], search_1=search_j)
         return self[key][rows]
 
     def renumbered(self, position: dict) -> EdgeMaps:
@@ -140,8 +142,8 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
     """Initial and refined vertex maps on every edge with match_pair's chain, one fit per unordered pair.
 
     parts : {i: bool} the shapes that may be partial scans (a pair is matched as partial when one of its shapes
-    is). prepared : {i: handle of shape i's (CleanMesh, Spectrum)} on ``runner`` (core.executor), which runs one
-    task per pair, the reference's pairs first. Full shapes are prepared once (descriptors and the fit's
+    is). prepared : {i: handle of shape i's (CleanMesh, Spectrum, Sampling)} on ``runner`` (core.executor), which
+    runs one task per pair, the reference's pairs first. Full shapes are prepared once (descriptors and the fit's
     operators, one task per shape) and matched pair by pair; an instance pair's fit starts from the maps
     composed through the reference. In a partial collection the reference is the full shape of its pairs; of
     two instances the paper takes S_i as full and S_{i+1} as the part, we take the one of smaller area as the
@@ -284,8 +286,8 @@ def _cached_pair(arrays: dict | None) -> PairMaps | None:
 
 
 def _full_shape_task(prepared, settings: Settings) -> PreparedShape:
-    clean, spec = prepared
-    return prepare_full_shape(clean.vertices, clean.faces, clean.report, spec, settings)
+    clean, spec, sampling = prepared
+    return prepare_full_shape(clean.vertices, clean.faces, clean.report, spec, settings, sampling=sampling)
 
 
 def _full_pair_task(a: PreparedShape, b: PreparedShape, settings: Settings, start, both_orientations: bool
@@ -298,8 +300,8 @@ def _full_pair_task(a: PreparedShape, b: PreparedShape, settings: Settings, star
 
 def _landmark_pair_task(prepared_a, prepared_b, settings: Settings, landmarks) -> PairMaps | Failure:
     """A full pair with landmarks: both shapes prepared with their landmark descriptors, for this pair only."""
-    ready = [prepare_full_shape(c.vertices, c.faces, c.report, spec, settings, lm)
-             for (c, spec), lm in zip((prepared_a, prepared_b), landmarks, strict=True)]
+    ready = [prepare_full_shape(c.vertices, c.faces, c.report, spec, settings, lm, sampling)
+             for (c, spec, sampling), lm in zip((prepared_a, prepared_b), landmarks, strict=True)]
     try:
         return match_prepared(*ready, settings, landmarks=landmarks)
     except MATCH_ERRORS as exc:
@@ -311,7 +313,7 @@ def _partial_pair_task(part, full, settings: Settings, names, landmarks=None, re
     """landmarks: optional ((l,) ids on the part, (l,) their partners on the full shape); reflect: match the
     part's mirror image (core.partial.match_partial)."""
     # the clean meshes: cleaning them again is the identity, so the maps stay on clean vertices
-    (clean_a, _), (clean_b, _) = part, full
+    (clean_a, _, _), (clean_b, _, _) = part, full
     try:
         return match_partial((clean_a.vertices, clean_a.faces), (clean_b.vertices, clean_b.faces), settings=settings,
                              names=names, landmarks=landmarks, reflect=reflect)
@@ -359,7 +361,7 @@ def check_initial_maps(initial_maps, members, cleans, n, failed, warnings) -> di
 
 def refine_given(initial, members, prepared, parts, settings, runner, report, warnings):
     """Pairwise refinement of the user's maps, one task per edge on ``runner`` (prepared: {i: handle of shape
-    i's (CleanMesh, Spectrum)}): ZoomOut per edge (full shapes); per partial pair (the smaller shape is the
+    i's (CleanMesh, Spectrum, Sampling)}): ZoomOut per edge (full shapes); per partial pair (the smaller shape is the
     part; a missing direction is the inversion) the extrinsic refinement or Bidirectional Partial ZoomOut
     (Settings.partial_refine). parts : {i: bool} the shapes that may be partial scans."""
     refined, covered = EdgeMaps(), {}
@@ -369,17 +371,15 @@ def refine_given(initial, members, prepared, parts, settings, runner, report, wa
 
     edges = sorted(e for e in initial if not (parts[e[0]] or parts[e[1]]))
     if edges:
-        sets = {i: weighted_samples(m.vertices, m.spectrum.mass, settings) for i, m in members.items()}
-        samples = {i: ids for i, (ids, _) in sets.items()}
-        tasks = [Task(_zoomout_task, (initial[(i, j)], prepared[i], prepared[j], *sets[i], settings),
+        tasks = [Task(_zoomout_task, (initial[(i, j)], prepared[i], prepared[j], settings),
                       f"edge-{i}-{j}", f"ZoomOut {members[i].name} -> {members[j].name}") for i, j in edges]
         for (i, j), (fm_ji, p2p_ij) in zip(edges, runner.fetch(runner.run(tasks, progress)), strict=True):
-            if samples[i] is None:
+            if members[i].sampling.samples is None:
                 refined[(i, j)] = p2p_ij
             else:
                 k = settings.zoomout_k_final
                 refined.add_sampled((i, j), fm_ji, members[j].spectrum.evecs[:, :k], members[i].spectrum.evecs[:, :k],
-                                    samples[i], p2p_ij)
+                                    members[i].sampling.samples, p2p_ij, members[j].sampling.search)
     pairs = [part_and_full(members, a, b) for a, b in sorted({(min(i, j), max(i, j)) for i, j in initial})
              if parts[a] or parts[b]]
     tasks = []
@@ -405,20 +405,20 @@ def refine_given(initial, members, prepared, parts, settings, runner, report, wa
     return refined, covered
 
 
-def _zoomout_task(p2p_ij, prepared_i, prepared_j, samples_i, weights_i, settings: Settings):
-    """(fm_ji, p2p_ij): ZoomOut of the user's map i -> j, on shape i's samples (s,) with their cell masses
-    weights_i (s,) when it has them (then p2p_ij is the map at those samples)."""
-    spec_i, spec_j = prepared_i[1], prepared_j[1]
+def _zoomout_task(p2p_ij, prepared_i, prepared_j, settings: Settings):
+    """(fm_ji, p2p_ij): ZoomOut of the user's map i -> j, on shape i's samples with their cell masses when it has
+    them (then p2p_ij is the map at those samples)."""
+    (_, spec_i, sampling_i), (_, spec_j, sampling_j) = prepared_i, prepared_j
     k0 = settings.zoomout_k_init
     fm_ji = fm_from_p2p(p2p_ij, spec_j.evecs[:, :k0], spec_i.evecs[:, :k0], spec_i.mass)
     return zoomout(fm_ji, spec_j.evecs, spec_i.evecs, spec_i.mass, k_final=settings.zoomout_k_final,
-                   step=settings.zoomout_step, samples_2=samples_i, weights_2=weights_i,
-                   dense_sizes=settings.zoomout_dense_sizes, dense=False)
+                   step=settings.zoomout_step, samples_2=sampling_i.samples, weights_2=sampling_i.weights,
+                   dense_sizes=settings.zoomout_dense_sizes, dense=False, search_1=sampling_j.search)
 
 
 def _partial_refine_task(prepared_m, prepared_f, p2p_mf, p2p_fm, settings: Settings):
     """(p2p part -> full, p2p full -> part) refined from the user's maps, or Failure."""
-    (part, spec_m), (full, spec_f) = prepared_m, prepared_f
+    (part, spec_m, _), (full, spec_f, _) = prepared_m, prepared_f
     try:
         if settings.partial_refine == "extrinsic":
             # the user's part -> full matches (given or inverted) seed the rigid alignment

@@ -18,6 +18,7 @@ from .maps import p2p_from_fm
 from .mesh import MeshReport
 from .pairmaps import PairMaps, maps_to_user, prepare_shape
 from .partial import match_partial
+from .recovery import SearchIndex, search_index
 from .sampling import farthest_point_sampling, sample_mass
 from .settings import Settings
 from .spectra import Spectrum
@@ -65,9 +66,9 @@ def _check_landmarks(landmarks, n_a: int, n_b: int) -> tuple[np.ndarray | None, 
 
 @dataclass(frozen=True)
 class PreparedShape:
-    """One full shape ready to be matched: validated mesh, its MeshReport, spectrum, the fit's operators and the
+    """One full shape ready to be matched: validated mesh, its MeshReport, spectrum, the fit's operators, the
     vertex samples ZoomOut queries from it (samples (s,) with their cell masses sample_weights (s,); None when it
-    runs on every vertex).
+    runs on every vertex) and its search index (core.recovery; None: searched exhaustively).
 
     A collection prepares each shape once and matches it against several others.
     """
@@ -80,6 +81,31 @@ class PreparedShape:
     operators: ShapeOperators
     samples: np.ndarray | None = None
     sample_weights: np.ndarray | None = None
+    search: SearchIndex | None = None
+
+
+@dataclass(frozen=True)
+class Sampling:
+    """The vertex samples the iterations on a shape run on, and its search index.
+
+    samples : (s,) farthest-point samples (Settings.zoomout_samples) or None for every vertex; weights : (s,) their
+    cell masses (core.sampling.sample_mass) or None; search : the core.recovery.SearchIndex of their cells when the
+    shape has more than Settings.search_budget vertices, else None (exhaustive searches).
+    """
+
+    samples: np.ndarray | None
+    weights: np.ndarray | None
+    search: SearchIndex | None
+
+
+def shape_sampling(vertices: np.ndarray, faces: np.ndarray, mass: np.ndarray, settings: Settings) -> Sampling:
+    """The Sampling of a shape (vertices (N, 3), faces (F, 3), vertex masses (N,)), computed once per shape."""
+    samples = zoomout_samples(vertices, settings)
+    if samples is None:
+        return Sampling(None, None, None)
+    large = settings.search_budget and len(vertices) > settings.search_budget
+    return Sampling(samples, sample_mass(vertices, mass, samples),
+                    search_index(vertices, faces, samples) if large else None)
 
 
 def prepare_full_shape(
@@ -89,16 +115,18 @@ def prepare_full_shape(
     spec: Spectrum,
     settings: Settings,
     landmarks: np.ndarray | None = None,
+    sampling: Sampling | None = None,
 ) -> PreparedShape:
     """Descriptors and reduced operators (basis size settings.fit_k) of a shape from prepare_shape, and ZoomOut's
-    samples."""
+    samples (``sampling``, when the caller computed them already)."""
     k = settings.fit_k
     descr = shape_descriptors(spec, settings, landmarks)
     ops = shape_operators(
         vertices, faces, spec.evals[:k], spec.evecs[:, :k], spec.mass, descr, orientation=settings.w_orient > 0
     )
-    samples, weights = weighted_samples(vertices, spec.mass, settings)
-    return PreparedShape(report.name, vertices, faces, report, spec, ops, samples, weights)
+    sampling = sampling or shape_sampling(vertices, faces, spec.mass, settings)
+    return PreparedShape(report.name, vertices, faces, report, spec, ops, sampling.samples, sampling.weights,
+                         sampling.search)
 
 
 def match_pair(
@@ -167,8 +195,8 @@ def match_prepared(
     reverse = min(fits, key=lambda r: fits[r][0])
     fm_ab = fits[reverse][1]
     fm_ba = fm_ab.T  # near-isometric pairs: the inverse of an orthogonal map is its transpose
-    initial_ba = p2p_from_fm(fm_ab, spec_a.evecs, spec_b.evecs)
-    initial_ab = p2p_from_fm(fm_ba, spec_b.evecs, spec_a.evecs)
+    initial_ba = p2p_from_fm(fm_ab, spec_a.evecs, spec_b.evecs, search_1=a.search)
+    initial_ab = p2p_from_fm(fm_ba, spec_b.evecs, spec_a.evecs, search_1=b.search)
     timings = {"initial": time.perf_counter() - t}
 
     t = time.perf_counter()
@@ -201,13 +229,6 @@ def zoomout_samples(vertices: np.ndarray, settings: Settings) -> np.ndarray | No
     return farthest_point_sampling(vertices, settings.zoomout_samples, seed=settings.seed)
 
 
-def weighted_samples(vertices: np.ndarray, mass: np.ndarray, settings: Settings):
-    """(samples (s,), their cell masses (s,)) ZoomOut queries from a shape (vertices (N, 3), mass (N,)), or
-    (None, None) when it runs on every vertex."""
-    samples = zoomout_samples(vertices, settings)
-    return samples, None if samples is None else sample_mass(vertices, mass, samples)
-
-
 def refine_pair(
     p2p_ab: np.ndarray, p2p_ba: np.ndarray, fm_ab: np.ndarray, a: PreparedShape, b: PreparedShape, settings: Settings
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -228,16 +249,19 @@ def refine_pair(
             step=settings.zoomout_step,
             samples_1=a.samples,
             samples_2=b.samples,
+            search_1=a.search,
+            search_2=b.search,
         )
     # each direction queries the samples of the shape it maps from
     w_bij = settings.zoomout_bijective_final
     args = dict(k_final=k_final, step=settings.zoomout_step, dense_sizes=settings.zoomout_dense_sizes,
                 dense=None if w_bij else True)
     final_ab, refined_ba = zoomout(fm_ab, spec_a.evecs, spec_b.evecs, spec_b.mass, samples_2=b.samples,
-                                   weights_2=b.sample_weights, **args)
+                                   weights_2=b.sample_weights, search_1=a.search, **args)
     final_ba, refined_ab = zoomout(fm_ab.T, spec_b.evecs, spec_a.evecs, spec_a.mass, samples_2=a.samples,
-                                   weights_2=a.sample_weights, **args)
+                                   weights_2=a.sample_weights, search_1=b.search, **args)
     if w_bij:
         # both directions' last functional maps recover each vertex map (Bijective ZoomOut's last step)
-        return bijective_vertex_maps(final_ab, final_ba, spec_a.evecs[:, :k_final], spec_b.evecs[:, :k_final], w_bij)
+        return bijective_vertex_maps(final_ab, final_ba, spec_a.evecs[:, :k_final], spec_b.evecs[:, :k_final], w_bij,
+                                     search_1=a.search, search_2=b.search)
     return refined_ab, refined_ba

@@ -58,6 +58,7 @@ class CollectionResult:
     # per position: a partial scan's vertices placed onto the reference by its pairwise map (core.groupwise)
     _placed: list[np.ndarray | None] = field(default_factory=list)
     _landmarks: dict = field(default_factory=dict)  # {(i, j) positions: (rows on i, their images on j)}
+    _searches: list = field(default_factory=list)  # per position its SearchIndex (core.recovery) or None
 
     @property
     def n_shapes(self) -> int:
@@ -124,7 +125,7 @@ class CollectionResult:
             return maps[(i, j)]
         if stage in self._embeddings:
             emb = self._embeddings[stage]
-            maps[(i, j)] = latent_map(emb[i], emb[j], *self._latent_limits(i, j))
+            maps[(i, j)] = latent_map(emb[i], emb[j], *self._latent_limits(i, j), self._search(j))
             return maps[(i, j)]
         if 0 not in (i, j):
             name_i, name_j = self.names[self._order[i]], self.names[self._order[j]]
@@ -139,6 +140,10 @@ class CollectionResult:
         image = compose(maps, self._paths[(i, j)], len(self._cleans[i].vertices))
         maps[(i, j)] = image
         return image
+
+    def _search(self, i: int):
+        """The search index of the shape at position i, or None (searched exhaustively)."""
+        return self._searches[i] if i < len(self._searches) else None
 
     def _latent_limits(self, i: int, j: int) -> tuple:
         """latent_map's (covered, fixed rows, their images) for the positions i -> j: in a partial collection a
@@ -181,7 +186,8 @@ class CollectionResult:
             a, b = self._check_shape(i), self._check_shape(j)
             if stage in self._embeddings and a != b and (a, b) not in self._maps[stage]:
                 remote.append((i, j, stage))
-                tasks.append(Task(latent_map, (embedding(stage, a), embedding(stage, b), *self._latent_limits(a, b)),
+                tasks.append(Task(latent_map, (embedding(stage, a), embedding(stage, b), *self._latent_limits(a, b),
+                                               self._search(b)),
                                   f"map-{stage}-{i}-{j}", f"{stage} map {self.names[i]} -> {self.names[j]}"))
         handles = dict(zip(remote, runner.run(tasks, progress), strict=True))
         for i, j, stage in requests:
@@ -228,17 +234,14 @@ class CollectionResult:
 
 
 def latent_map(emb_i: np.ndarray, emb_j: np.ndarray, covered: np.ndarray | None = None,
-               rows: np.ndarray | None = None, images: np.ndarray | None = None) -> np.ndarray:
+               rows: np.ndarray | None = None, images: np.ndarray | None = None, search_j=None) -> np.ndarray:
     """(n_i,) vertex map i -> j (clean meshes) from the latent embeddings emb_i (n_i, d), emb_j (n_j, d).
 
     covered : optional (n_j,) bool, the only vertices of j that may be images; rows (r,) of i take the given
-    images (r,) instead of their latent ones (kept pairwise images, landmarks).
+    images (r,) instead of their latent ones (kept pairwise images, landmarks); search_j : j's search index
+    (core.recovery) or None.
     """
-    if covered is None:
-        image = latent_p2p(emb_i, emb_j)
-    else:
-        ids = np.flatnonzero(covered)
-        image = ids[latent_p2p(emb_i, emb_j[ids])]
+    image = latent_p2p(emb_i, emb_j, search_j, covered)
     if rows is not None:
         image[rows] = images
     return image

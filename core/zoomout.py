@@ -11,6 +11,7 @@ import numpy as np
 
 from .maps import fm_from_p2p, fm_from_p2p_weighted, p2p_from_fm
 from .nn import nearest_neighbors
+from .recovery import SearchIndex, nearest_vertices
 
 
 def _sizes(k_start: int, k_final: int, step: int) -> list[int]:
@@ -31,12 +32,14 @@ def zoomout(
     weights_2: np.ndarray | None = None,
     dense_sizes: int = 0,
     dense: bool | None = True,
+    search_1: SearchIndex | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Refine a square functional map 1 -> 2 from size k to k_final.
 
     fm_12 : (k, k); evecs_1 : (n1, >=k_final); evecs_2 : (n2, >=k_final); mass_2 : (n2,).
     samples_2 : optional (s2,) vertices of shape 2 on which the iterations run, weights_2 their (s2,) masses
-    (core.sampling.sample_mass), dense_sizes the first sizes run on every vertex anyway; see zoomout_schedule.
+    (core.sampling.sample_mass), dense_sizes the first sizes run on every vertex anyway; search_1 : shape 1's
+    search index (core.recovery; None: exhaustive searches); see zoomout_schedule.
     Returns (fm_12 (k_final, k_final), p2p_21 (n2,) values on shape 1), the dense map of the final fm_12;
     see zoomout_schedule for ``dense=False``.
     """
@@ -45,7 +48,7 @@ def zoomout(
         raise ValueError(f"zoomout expects a square functional map, got {fm_12.shape}")
     sizes = [(k, k) for k in _sizes(k1, k_final, step)[1:]]
     return zoomout_schedule(fm_12, evecs_1, evecs_2, mass_2, sizes, samples_2=samples_2, weights_2=weights_2,
-                            dense_sizes=dense_sizes, dense=dense)
+                            dense_sizes=dense_sizes, dense=dense, search_1=search_1)
 
 
 def zoomout_schedule(
@@ -59,6 +62,7 @@ def zoomout_schedule(
     weights_2: np.ndarray | None = None,
     dense_sizes: int = 0,
     dense: bool | None = True,
+    search_1: SearchIndex | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """ZoomOut through a list of (k1, k2) basis sizes; rectangular sizes serve partial shapes.
 
@@ -88,16 +92,16 @@ def zoomout_schedule(
     e2 = evecs_2[samples_2] if sub else evecs_2
     for step, (k1, k2) in enumerate(sizes):
         if sub and step >= dense_sizes:
-            p2p_21 = p2p_from_fm(fm_12, evecs_1, e2)
+            p2p_21 = p2p_from_fm(fm_12, evecs_1, e2, search_1=search_1)
             fm_12 = fm_from_p2p_weighted(p2p_21, evecs_1[:, :k1], e2[:, :k2], weights_2)
         else:
-            p2p_21 = p2p_from_fm(fm_12, evecs_1, evecs_2)
+            p2p_21 = p2p_from_fm(fm_12, evecs_1, evecs_2, search_1=search_1)
             fm_12 = fm_from_p2p(p2p_21, evecs_1[:, :k1], evecs_2[:, :k2], mass_2)
     if dense is None:
         return fm_12, None
     if sub and not dense:
-        return fm_12, p2p_from_fm(fm_12, evecs_1, e2)
-    return fm_12, p2p_from_fm(fm_12, evecs_1, evecs_2)
+        return fm_12, p2p_from_fm(fm_12, evecs_1, e2, search_1=search_1)
+    return fm_12, p2p_from_fm(fm_12, evecs_1, evecs_2, search_1=search_1)
 
 
 def bijective_step(
@@ -138,10 +142,13 @@ def bijective_zoomout(
     samples_1: np.ndarray | None = None,
     samples_2: np.ndarray | None = None,
     w_bij: float = 1.0,
+    search_1: SearchIndex | None = None,
+    search_2: SearchIndex | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Bijective ZoomOut on square sizes k_init, k_init + step, ..., k_final.
 
-    p2p_12 : (n1,), p2p_21 : (n2,) initial vertex maps; evecs (n, >=k_final); masses (n,).
+    p2p_12 : (n1,), p2p_21 : (n2,) initial vertex maps; evecs (n, >=k_final); masses (n,); search indices of the
+    shapes (core.recovery) for the final dense recovery.
     Returns refined dense (p2p_12 (n1,), p2p_21 (n2,)).
     """
     sub = samples_1 is not None and samples_2 is not None
@@ -159,15 +166,20 @@ def bijective_zoomout(
     # final dense pass from the last functional maps built on the samples
     fm_12 = fm_from_p2p(s21, e1[:, :k_final], e2[:, :k_final], None)
     fm_21 = fm_from_p2p(s12, e2[:, :k_final], e1[:, :k_final], None)
-    return bijective_vertex_maps(fm_12, fm_21, evecs_1[:, :k_final], evecs_2[:, :k_final], w_bij)
+    return bijective_vertex_maps(fm_12, fm_21, evecs_1[:, :k_final], evecs_2[:, :k_final], w_bij, search_1=search_1,
+                                 search_2=search_2)
 
 
 def bijective_vertex_maps(
-    fm_12: np.ndarray, fm_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, w_bij: float = 1.0
+    fm_12: np.ndarray, fm_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, w_bij: float = 1.0, *,
+    search_1: SearchIndex | None = None, search_2: SearchIndex | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Vertex maps (p2p_12 (n1,), p2p_21 (n2,)) of fm_12 (k2, k1) and fm_21 (k1, k2), each from one query in
-    the embedding [usual ZoomOut term, bijectivity term]; evecs_1 (n1, k1), evecs_2 (n2, k2)."""
+    the embedding [usual ZoomOut term, bijectivity term]; evecs_1 (n1, k1), evecs_2 (n2, k2); the shapes' search
+    indices (core.recovery; None: exhaustive)."""
     w = np.sqrt(w_bij)
-    p2p_21 = nearest_neighbors(np.hstack([evecs_1 @ fm_12.T, w * (evecs_1 @ fm_21)]), np.hstack([evecs_2, w * evecs_2]))
-    p2p_12 = nearest_neighbors(np.hstack([evecs_2 @ fm_21.T, w * (evecs_2 @ fm_12)]), np.hstack([evecs_1, w * evecs_1]))
+    p2p_21 = nearest_vertices(np.hstack([evecs_1 @ fm_12.T, w * (evecs_1 @ fm_21)]), np.hstack([evecs_2, w * evecs_2]),
+                              search_1)
+    p2p_12 = nearest_vertices(np.hstack([evecs_2 @ fm_21.T, w * (evecs_2 @ fm_12)]), np.hstack([evecs_1, w * evecs_1]),
+                              search_2)
     return p2p_12, p2p_21

@@ -1,0 +1,137 @@
+"""Nearest-vertex search in an embedding at a cost linear in the vertex count (issue 12): the dense answer of every
+stage on a large mesh.
+
+A vertex map from an embedding asks, for each query row, the nearest of the N embedded vertices of a shape. The
+exhaustive search costs N per query, so a dense map between two meshes of N vertices costs N^2 (10 maps between
+200k-vertex scans: hours). Spectral and latent embeddings vary slowly over the surface (the 100th eigenfunction's
+wavelength is ~0.2 sqrt(area), a 1500-sample cell ~0.03), so the search runs in two levels on a partition of the
+shape into the Voronoi cells of its farthest-point samples: each query first finds its nearest samples, then the
+nearest vertex among the cells of those samples and the cells next to them. The cost is s + (a few cells) per
+query instead of N. ``search_index`` builds the partition once per shape; ``nearest_vertices`` searches it, and
+falls back to the exhaustive search (core.nn) for a shape without one (at most Settings.search_budget vertices:
+there both cost the same and the exact answer is kept).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from .nn import _BLOCK_ELEMENTS, nearest_neighbors
+
+COARSE_HITS = 2  # nearest samples per query whose neighbourhoods are searched (1 misses ~1 % near cell corners)
+
+
+@dataclass(frozen=True)
+class SearchIndex:
+    """A shape partitioned into the Voronoi cells of vertex samples.
+
+    samples : (s,) vertex ids; cell : (N,) the sample cell of each vertex (nearest sample in space);
+    near_indptr (s + 1,), near_indices : for each cell c the vertices of c and of the cells sharing a mesh edge
+    with it, near_indices[near_indptr[c]:near_indptr[c + 1]] (CSR layout).
+    """
+
+    samples: np.ndarray
+    cell: np.ndarray
+    near_indptr: np.ndarray
+    near_indices: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.cell)
+
+
+def search_index(vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray) -> SearchIndex:
+    """The cells of samples (s,) on a mesh (vertices (N, 3), faces (F, 3)), each with its neighbourhood."""
+    samples = np.asarray(samples, dtype=np.int64)
+    n, s = len(vertices), len(samples)
+    cell = cKDTree(vertices[samples]).query(vertices, workers=-1)[1].astype(np.int64)
+    cell[samples] = np.arange(s)  # a sample owns its own cell even where two samples coincide
+    members = sp.csr_matrix((np.ones(n, dtype=np.int8), (cell, np.arange(n))), shape=(s, n))
+    # cells are adjacent when a mesh edge joins them; each cell neighbours itself
+    ends = np.asarray(faces, dtype=np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    a, b = cell[ends[:, 0]], cell[ends[:, 1]]
+    adjacency = sp.csr_matrix((np.ones(len(a) + s, dtype=np.int8), (np.r_[a, np.arange(s)], np.r_[b, np.arange(s)])),
+                              shape=(s, s))
+    adjacency = ((adjacency + adjacency.T) > 0).astype(np.int8)
+    near = ((adjacency @ members) > 0).tocsr()
+    near.sort_indices()
+    return SearchIndex(samples, cell, near.indptr.astype(np.int64), near.indices.astype(np.int64))
+
+
+def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex | None,
+                     allowed: np.ndarray | None = None) -> np.ndarray:
+    """(m,) for each query row the vertex whose row of points is nearest.
+
+    points : (N, d) the embedding of a shape's vertices; queries : (m, d); index : that shape's SearchIndex, or
+    None for the exhaustive search; allowed : optional (N,) bool, the only vertices that may be answers.
+    With an index, each query is compared with the samples, then with the vertices near its COARSE_HITS nearest
+    samples: on embeddings of a smooth map the answer is the exhaustive one for >= 99 % of the queries and a
+    neighbour of it otherwise (tests/test_recovery.py).
+    """
+    if allowed is not None and not allowed.any():
+        allowed = None
+    if index is None:
+        if allowed is None:
+            return nearest_neighbors(points, queries)
+        ids = np.flatnonzero(allowed)
+        return ids[nearest_neighbors(points[ids], queries)]
+    if points.ndim != 2 or queries.ndim != 2 or points.shape[1] != queries.shape[1] or len(points) != index.n:
+        raise ValueError(f"points {points.shape} (an index of {index.n} vertices) and queries {queries.shape} must be "
+                         f"2-D with equal widths")
+    p = _augmented(points)
+    q = np.ones((len(queries), p.shape[1]), dtype=np.float32)
+    q[:, :-1] = queries
+    samples = index.samples if allowed is None else index.samples[allowed[index.samples]]
+    if len(samples) < COARSE_HITS:
+        return nearest_vertices(points, queries, None, allowed)
+    hits = _coarse_hits(p[samples], q, COARSE_HITS)  # (m, COARSE_HITS) positions in samples
+    cells = index.cell[samples[hits]]
+    return _fine(p, q, cells, index, allowed)
+
+
+def _augmented(points: np.ndarray) -> np.ndarray:
+    """(N, d + 1) float32 rows [x, -|x|^2 / 2]: the nearest row to q maximises [x, -|x|^2 / 2] . [q, 1]."""
+    n, d = points.shape
+    p = np.empty((n, d + 1), dtype=np.float32)
+    p[:, :d] = points
+    p[:, d] = -0.5 * np.einsum("nd,nd->n", p[:, :d], p[:, :d])
+    return p
+
+
+def _coarse_hits(p_samples: np.ndarray, q: np.ndarray, t: int) -> np.ndarray:
+    """(m, t) positions of the t nearest sample rows (p_samples (s, d + 1), augmented) for each query (m, d + 1)."""
+    out = np.empty((len(q), t), dtype=np.int64)
+    block = max(1, _BLOCK_ELEMENTS // max(1, len(p_samples)))
+    for start in range(0, len(q), block):
+        score = q[start : start + block] @ p_samples.T
+        rows = np.arange(len(score))
+        for h in range(t):  # t argmax passes: faster than argpartition for t <= 3
+            out[start : start + block, h] = best = np.argmax(score, axis=1)
+            score[rows, best] = -np.inf
+    return out
+
+
+def _fine(p: np.ndarray, q: np.ndarray, cells: np.ndarray, index: SearchIndex, allowed: np.ndarray | None
+          ) -> np.ndarray:
+    """Nearest vertex of each query among the neighbourhoods of its cells (m, t), one product per group of queries
+    sharing their first cell."""
+    out = np.empty(len(q), dtype=np.int64)
+    first = cells[:, 0]
+    order = np.argsort(first, kind="stable")
+    bounds = np.flatnonzero(np.diff(first[order])) + 1
+    indptr, indices = index.near_indptr, index.near_indices
+    for group in np.split(order, bounds):
+        own = np.unique(cells[group])
+        candidates = np.unique(np.concatenate([indices[indptr[c] : indptr[c + 1]] for c in own]))
+        if allowed is not None:
+            kept = candidates[allowed[candidates]]
+            candidates = kept if len(kept) else np.flatnonzero(allowed)
+        out[group] = candidates[np.argmax(q[group] @ p[candidates].T, axis=1)]
+    return out
+
+
+__all__ = ["COARSE_HITS", "SearchIndex", "nearest_vertices", "search_index"]
