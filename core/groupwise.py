@@ -126,12 +126,27 @@ def consistent_zoomout(
             emb = [np.hstack([e, beta * blocks.get(i, np.zeros((len(e), local.m)))]) for i, e in enumerate(emb)]
             emb_all = [np.hstack([e, beta * (local.evecs[i] @ Z[i] if i in Z else np.zeros((len(e), local.m)))])
                        for i, e in enumerate(emb_all)]
-        maps = {(i, j): nearest_vertices(emb_all[j], emb[i], None if searches is None else searches[j],
-                                         None if targets is None else targets.get((i, j)))
-                for (i, j) in maps}
+        maps = _images(maps, emb, emb_all, targets or {}, searches or [None] * n)
         if progress is not None:
             progress(k)
     return ConsistentMaps(cclb.Y, Z, sizes[-1], list(sizes), maps, cclb, local_cclb)
+
+
+def _images(maps: dict, emb: list, emb_all: list, targets: dict, searches: list) -> dict:
+    """{(i, j): (s_i,) the vertex of j nearest to each sample of i in the embeddings}, the edges into one shape
+    searched together where their targets agree (one pass over that shape's vertices serves them all)."""
+    out, groups = {}, {}
+    for i, j in maps:
+        allowed = targets.get((i, j))
+        if allowed is None:
+            groups.setdefault(j, []).append(i)
+        else:
+            out[(i, j)] = nearest_vertices(emb_all[j], emb[i], searches[j], allowed)
+    for j, sources in groups.items():
+        found = nearest_vertices(emb_all[j], np.vstack([emb[i] for i in sources]), searches[j])
+        for i, part in zip(sources, np.split(found, np.cumsum([len(emb[i]) for i in sources])[:-1]), strict=True):
+            out[(i, j)] = part
+    return {e: out[e] for e in maps}
 
 
 def _local_step(local: LocalBasis, local_rows: dict, maps: dict, weights):

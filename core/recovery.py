@@ -22,15 +22,18 @@ from scipy.spatial import cKDTree
 
 from .nn import _BLOCK_ELEMENTS, nearest_neighbors
 
-COARSE_HITS = 2  # nearest samples per query whose neighbourhoods are searched (1 misses ~1 % near cell corners)
+COARSE_HITS = 1
+QUERIES_PER_CELL = 16  # a search's level has about this many queries per cell (SearchIndex.level)
+NEAR_RINGS = 2  # rings of cells around a query's nearest sample searched
+LEVEL_RATIO = 4  # cells of consecutive levels
 
 
 @dataclass(frozen=True)
-class SearchIndex:
-    """A shape partitioned into the Voronoi cells of vertex samples.
+class CellLevel:
+    """A shape partitioned into the Voronoi cells of c vertex samples.
 
-    samples : (s,) vertex ids; cell : (N,) the sample cell of each vertex (nearest sample in space);
-    near_indptr (s + 1,), near_indices : for each cell c the vertices of c and of the cells sharing a mesh edge
+    samples : (c,) vertex ids; cell : (N,) the cell of each vertex (its nearest sample in space);
+    near_indptr (c + 1,), near_indices : for each cell the vertices of it and of the cells sharing a mesh edge
     with it, near_indices[near_indptr[c]:near_indptr[c + 1]] (CSR layout).
     """
 
@@ -39,27 +42,58 @@ class SearchIndex:
     near_indptr: np.ndarray
     near_indices: np.ndarray
 
-    @property
-    def n(self) -> int:
-        return len(self.cell)
+
+@dataclass(frozen=True)
+class SearchIndex:
+    """Cell partitions of one shape at a few sizes (finest first), from the prefixes of one farthest-point sample.
+
+    A search picks the level whose cells hold about QUERIES_PER_CELL of its queries: every candidate vertex is
+    gathered once per group of queries sharing a cell, so a few queries (the samples of an iteration) are searched
+    fastest in large cells and many (a dense map) in small ones.
+    """
+
+    levels: tuple
+    n: int
+
+    def level(self, n_queries: int) -> CellLevel:
+        """The coarsest level with at least n_queries / QUERIES_PER_CELL cells, else the finest."""
+        for level in reversed(self.levels):
+            if len(level.samples) * QUERIES_PER_CELL >= n_queries:
+                return level
+        return self.levels[0]
 
 
 def search_index(vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray) -> SearchIndex:
-    """The cells of samples (s,) on a mesh (vertices (N, 3), faces (F, 3)), each with its neighbourhood."""
+    """The SearchIndex of a mesh (vertices (N, 3), faces (F, 3)) from samples (s,) in farthest-point order (each
+    prefix is a farthest-point sample too): levels of s, s / 4, s / 16, ... cells, the coarsest of >= 64."""
     samples = np.asarray(samples, dtype=np.int64)
-    n, s = len(vertices), len(samples)
-    cell = cKDTree(vertices[samples]).query(vertices, workers=-1)[1].astype(np.int64)
-    cell[samples] = np.arange(s)  # a sample owns its own cell even where two samples coincide
-    members = sp.csr_matrix((np.ones(n, dtype=np.int8), (cell, np.arange(n))), shape=(s, n))
-    # cells are adjacent when a mesh edge joins them; each cell neighbours itself
     ends = np.asarray(faces, dtype=np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    levels, c = [], len(samples)
+    while True:
+        levels.append(_cell_level(vertices, ends, samples[:c]))
+        c //= LEVEL_RATIO
+        if c < 64:
+            break
+    return SearchIndex(tuple(levels), len(vertices))
+
+
+def _cell_level(vertices: np.ndarray, ends: np.ndarray, samples: np.ndarray) -> CellLevel:
+    """The cells of samples (c,) and their neighbourhoods; ends (E, 2) the mesh's edges."""
+    n, c = len(vertices), len(samples)
+    cell = cKDTree(vertices[samples]).query(vertices, workers=-1)[1].astype(np.int64)
+    cell[samples] = np.arange(c)  # a sample owns its own cell even where two samples coincide
+    members = sp.csr_matrix((np.ones(n, dtype=np.int8), (cell, np.arange(n))), shape=(c, n))
+    # cells are adjacent when a mesh edge joins them; each cell neighbours itself
     a, b = cell[ends[:, 0]], cell[ends[:, 1]]
-    adjacency = sp.csr_matrix((np.ones(len(a) + s, dtype=np.int8), (np.r_[a, np.arange(s)], np.r_[b, np.arange(s)])),
-                              shape=(s, s))
-    adjacency = ((adjacency + adjacency.T) > 0).astype(np.int8)
-    near = ((adjacency @ members) > 0).tocsr()
+    adjacency = sp.csr_matrix((np.ones(len(a) + c, dtype=np.int8), (np.r_[a, np.arange(c)], np.r_[b, np.arange(c)])),
+                              shape=(c, c))
+    adjacency = ((adjacency + adjacency.T) > 0).astype(np.int32)
+    reach = adjacency
+    for _ in range(NEAR_RINGS - 1):
+        reach = ((reach @ adjacency) > 0).astype(np.int32)
+    near = ((reach @ members) > 0).tocsr()
     near.sort_indices()
-    return SearchIndex(samples, cell, near.indptr.astype(np.int64), near.indices.astype(np.int64))
+    return CellLevel(samples, cell, near.indptr.astype(np.int64), near.indices.astype(np.int64))
 
 
 def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex | None,
@@ -85,12 +119,13 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     p = _augmented(points)
     q = np.ones((len(queries), p.shape[1]), dtype=np.float32)
     q[:, :-1] = queries
-    samples = index.samples if allowed is None else index.samples[allowed[index.samples]]
+    level = index.level(len(queries))
+    samples = level.samples if allowed is None else level.samples[allowed[level.samples]]
     if len(samples) < COARSE_HITS:
         return nearest_vertices(points, queries, None, allowed)
     hits = _coarse_hits(p[samples], q, COARSE_HITS)  # (m, COARSE_HITS) positions in samples
-    cells = index.cell[samples[hits]]
-    return _fine(p, q, cells, index, allowed)
+    cells = level.cell[samples[hits]]
+    return _fine(p, q, cells, level, allowed)
 
 
 def _augmented(points: np.ndarray) -> np.ndarray:
@@ -115,7 +150,7 @@ def _coarse_hits(p_samples: np.ndarray, q: np.ndarray, t: int) -> np.ndarray:
     return out
 
 
-def _fine(p: np.ndarray, q: np.ndarray, cells: np.ndarray, index: SearchIndex, allowed: np.ndarray | None
+def _fine(p: np.ndarray, q: np.ndarray, cells: np.ndarray, level: CellLevel, allowed: np.ndarray | None
           ) -> np.ndarray:
     """Nearest vertex of each query among the neighbourhoods of its cells (m, t), one product per group of queries
     sharing their first cell."""
@@ -123,10 +158,11 @@ def _fine(p: np.ndarray, q: np.ndarray, cells: np.ndarray, index: SearchIndex, a
     first = cells[:, 0]
     order = np.argsort(first, kind="stable")
     bounds = np.flatnonzero(np.diff(first[order])) + 1
-    indptr, indices = index.near_indptr, index.near_indices
+    indptr, indices = level.near_indptr, level.near_indices
     for group in np.split(order, bounds):
-        own = np.unique(cells[group])
-        candidates = np.unique(np.concatenate([indices[indptr[c] : indptr[c + 1]] for c in own]))
+        # a vertex twice among the candidates costs a column, not a wrong answer: no pass removes repeats
+        own = np.unique(cells[group]) if len(group) > 1 else cells[group[0]]
+        candidates = np.concatenate([indices[indptr[c] : indptr[c + 1]] for c in own])
         if allowed is not None:
             kept = candidates[allowed[candidates]]
             candidates = kept if len(kept) else np.flatnonzero(allowed)
@@ -134,4 +170,4 @@ def _fine(p: np.ndarray, q: np.ndarray, cells: np.ndarray, index: SearchIndex, a
     return out
 
 
-__all__ = ["COARSE_HITS", "SearchIndex", "nearest_vertices", "search_index"]
+__all__ = ["COARSE_HITS", "CellLevel", "SearchIndex", "nearest_vertices", "search_index"]
