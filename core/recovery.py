@@ -22,7 +22,6 @@ from scipy.spatial import cKDTree
 
 from .nn import _BLOCK_ELEMENTS, nearest_neighbors
 
-COARSE_HITS = 1
 QUERIES_PER_CELL = 16  # a search's level has about this many queries per cell (SearchIndex.level)
 NEAR_RINGS = 2  # rings of cells around a query's nearest sample searched
 LEVEL_RATIO = 4  # cells of consecutive levels
@@ -32,15 +31,19 @@ LEVEL_RATIO = 4  # cells of consecutive levels
 class CellLevel:
     """A shape partitioned into the Voronoi cells of c vertex samples.
 
-    samples : (c,) vertex ids; cell : (N,) the cell of each vertex (its nearest sample in space);
-    near_indptr (c + 1,), near_indices : for each cell the vertices of it and of the cells sharing a mesh edge
-    with it, near_indices[near_indptr[c]:near_indptr[c + 1]] (CSR layout).
+    samples : (c,) vertex ids; cell : (N,) the cell of each vertex (its nearest sample in space); order : (N,) the
+    vertices sorted by cell; near_indptr (c + 1,), near_indices : for each cell the vertices of it and of the cells
+    within NEAR_RINGS rings of it (cells are adjacent when a mesh edge joins them), as positions in ``order``:
+    order[near_indices[near_indptr[c]:near_indptr[c + 1]]] (CSR layout). A search gathers the embedding in that
+    order once, so the rows of one cell's neighbourhood lie in a few contiguous runs.
     """
 
     samples: np.ndarray
     cell: np.ndarray
+    order: np.ndarray
     near_indptr: np.ndarray
     near_indices: np.ndarray
+    reach: sp.csr_matrix  # (c, c) bool: the cells within NEAR_RINGS rings of each cell
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,8 @@ def _cell_level(vertices: np.ndarray, ends: np.ndarray, samples: np.ndarray) -> 
     n, c = len(vertices), len(samples)
     cell = cKDTree(vertices[samples]).query(vertices, workers=-1)[1].astype(np.int64)
     cell[samples] = np.arange(c)  # a sample owns its own cell even where two samples coincide
-    members = sp.csr_matrix((np.ones(n, dtype=np.int8), (cell, np.arange(n))), shape=(c, n))
+    order = np.argsort(cell, kind="stable")
+    members = sp.csr_matrix((np.ones(n, dtype=np.int8), (cell[order], np.arange(n))), shape=(c, n))
     # cells are adjacent when a mesh edge joins them; each cell neighbours itself
     a, b = cell[ends[:, 0]], cell[ends[:, 1]]
     adjacency = sp.csr_matrix((np.ones(len(a) + c, dtype=np.int8), (np.r_[a, np.arange(c)], np.r_[b, np.arange(c)])),
@@ -93,7 +97,8 @@ def _cell_level(vertices: np.ndarray, ends: np.ndarray, samples: np.ndarray) -> 
         reach = ((reach @ adjacency) > 0).astype(np.int32)
     near = ((reach @ members) > 0).tocsr()
     near.sort_indices()
-    return CellLevel(samples, cell, near.indptr.astype(np.int64), near.indices.astype(np.int64))
+    return CellLevel(samples, cell, order, near.indptr.astype(np.int64), near.indices.astype(np.int64),
+                     (reach > 0).tocsr())
 
 
 def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex | None,
@@ -102,9 +107,10 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
 
     points : (N, d) the embedding of a shape's vertices; queries : (m, d); index : that shape's SearchIndex, or
     None for the exhaustive search; allowed : optional (N,) bool, the only vertices that may be answers.
-    With an index, each query is compared with the samples, then with the vertices near its COARSE_HITS nearest
-    samples: on embeddings of a smooth map the answer is the exhaustive one for >= 99 % of the queries and a
-    neighbour of it otherwise (tests/test_recovery.py).
+    With an index, each query is compared with the samples of a level's cells, then with the vertices near its
+    nearest sample (and near its second nearest where that lies apart). On the chain's embeddings (k >= 60) the
+    answer is the exhaustive one for >= 99.99 % of the queries (tests/test_recovery.py); at k = 30, for 99.2 %:
+    there the exhaustive answer of 0.8 % of the vertices jumps between two regions embedded alike.
     """
     if allowed is not None and not allowed.any():
         allowed = None
@@ -121,11 +127,20 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     q[:, :-1] = queries
     level = index.level(len(queries))
     samples = level.samples if allowed is None else level.samples[allowed[level.samples]]
-    if len(samples) < COARSE_HITS:
+    if len(samples) < 2:
         return nearest_vertices(points, queries, None, allowed)
-    hits = _coarse_hits(p[samples], q, COARSE_HITS)  # (m, COARSE_HITS) positions in samples
-    cells = level.cell[samples[hits]]
-    return _fine(p, q, cells, level, allowed)
+    first, second = (level.cell[samples[h]] for h in _nearest_two(p[samples], q))
+    rows = p[level.order]
+    kept = None if allowed is None else allowed[level.order]
+    found, score = _fine(rows, q, first, level, kept)
+    # a query whose second nearest sample lies beyond the first one's neighbourhood sits between two regions
+    # of the shape that embed alike (a near-symmetry): its answer may be in either, so both are searched
+    far = np.flatnonzero(~np.asarray(level.reach[first, second]).ravel())
+    if len(far):
+        other, other_score = _fine(rows, q[far], second[far], level, kept)
+        better = other_score > score[far]
+        found[far[better]] = other[better]
+    return level.order[found]
 
 
 def _augmented(points: np.ndarray) -> np.ndarray:
@@ -137,37 +152,38 @@ def _augmented(points: np.ndarray) -> np.ndarray:
     return p
 
 
-def _coarse_hits(p_samples: np.ndarray, q: np.ndarray, t: int) -> np.ndarray:
-    """(m, t) positions of the t nearest sample rows (p_samples (s, d + 1), augmented) for each query (m, d + 1)."""
-    out = np.empty((len(q), t), dtype=np.int64)
-    block = max(1, _BLOCK_ELEMENTS // max(1, len(p_samples)))
+def _nearest_two(p_rows: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((m,), (m,)) the nearest and second nearest of the augmented rows p_rows (r >= 2, d + 1) to each augmented
+    query (m, d + 1)."""
+    first, second = np.empty(len(q), dtype=np.int64), np.empty(len(q), dtype=np.int64)
+    block = max(1, _BLOCK_ELEMENTS // max(1, len(p_rows)))
     for start in range(0, len(q), block):
-        score = q[start : start + block] @ p_samples.T
-        rows = np.arange(len(score))
-        for h in range(t):  # t argmax passes: faster than argpartition for t <= 3
-            out[start : start + block, h] = best = np.argmax(score, axis=1)
-            score[rows, best] = -np.inf
-    return out
+        score = q[start : start + block] @ p_rows.T
+        first[start : start + block] = best = np.argmax(score, axis=1)
+        score[np.arange(len(score)), best] = -np.inf
+        second[start : start + block] = np.argmax(score, axis=1)
+    return first, second
 
 
-def _fine(p: np.ndarray, q: np.ndarray, cells: np.ndarray, level: CellLevel, allowed: np.ndarray | None
-          ) -> np.ndarray:
-    """Nearest vertex of each query among the neighbourhoods of its cells (m, t), one product per group of queries
-    sharing their first cell."""
-    out = np.empty(len(q), dtype=np.int64)
-    first = cells[:, 0]
-    order = np.argsort(first, kind="stable")
-    bounds = np.flatnonzero(np.diff(first[order])) + 1
+def _fine(rows: np.ndarray, q: np.ndarray, cells: np.ndarray, level: CellLevel, kept: np.ndarray | None
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """(positions in level.order (m,), their scores (m,)): the best row (rows (N, d + 1), the augmented embedding
+    in level.order) for each query among the neighbourhood of its cell (m,), one product per cell; kept : (N,)
+    bool in that order, the rows that may be answers, or None."""
+    found, best = np.empty(len(q), dtype=np.int64), np.empty(len(q), dtype=np.float32)
+    by_cell = np.argsort(cells, kind="stable")
+    bounds = np.flatnonzero(np.diff(cells[by_cell])) + 1
     indptr, indices = level.near_indptr, level.near_indices
-    for group in np.split(order, bounds):
-        # a vertex twice among the candidates costs a column, not a wrong answer: no pass removes repeats
-        own = np.unique(cells[group]) if len(group) > 1 else cells[group[0]]
-        candidates = np.concatenate([indices[indptr[c] : indptr[c + 1]] for c in own])
-        if allowed is not None:
-            kept = candidates[allowed[candidates]]
-            candidates = kept if len(kept) else np.flatnonzero(allowed)
-        out[group] = candidates[np.argmax(q[group] @ p[candidates].T, axis=1)]
-    return out
+    for group in np.split(by_cell, bounds):
+        c = cells[group[0]]
+        near = indices[indptr[c] : indptr[c + 1]]
+        if kept is not None:
+            inside = near[kept[near]]
+            near = inside if len(inside) else np.flatnonzero(kept)
+        score = q[group] @ rows[near].T
+        top = np.argmax(score, axis=1)
+        found[group], best[group] = near[top], score[np.arange(len(group)), top]
+    return found, best
 
 
-__all__ = ["COARSE_HITS", "CellLevel", "SearchIndex", "nearest_vertices", "search_index"]
+__all__ = ["CellLevel", "SearchIndex", "nearest_vertices", "search_index"]

@@ -47,11 +47,12 @@ class Settings:
         0: each direction from its own map. At 0.5 the median edge is 0.5-1 % ahead of a dense ZoomOut on FAUST
         and the cats, where each direction alone was up to 0.5 % behind.
       search_budget: a shape of more vertices is never searched whole: every nearest-vertex search among its
-        vertices (the vertex maps of each stage, ZoomOut's images) compares a query with its zoomout_samples samples,
-        then with the vertices of the cells around its two nearest samples (core.recovery), at a cost linear in the
-        vertex count instead of quadratic. Up to this size the search is exhaustive, as before; 0: always
-        exhaustive. On a generated pair of 50k vertices the cell search gives the exhaustive answer for every
-        vertex in 0.10x its time.
+        vertices (the vertex maps of every stage, ZoomOut's and the consistent refinement's images) compares a
+        query with the samples of its cells (prefixes of the zoomout_samples farthest-point samples), then with
+        the vertices within two rings of cells around the nearest one (core.recovery): a cost linear in the vertex
+        count instead of quadratic. Up to this size the search is exhaustive, as before; 0: always exhaustive.
+        On a generated pair of 50k vertices it gives the exhaustive answer for 99.99 % of the vertices of a
+        dense map in 0.08x its time (tests/test_recovery.py checks >= 99 % at 20k).
       zoomout_k_init: basis size ZoomOut starts from when it refines given vertex maps
         (refine_collection's initial_maps; dossier §18: 20).
     Partial shapes (match_pair(..., partial=True): a is the part, b the full shape)

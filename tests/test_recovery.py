@@ -1,0 +1,127 @@
+"""The cell search (core.recovery) against the exhaustive search, and the chain at the default sample budget against
+the chain on every vertex (issue 12): a generated pair of ~20k vertices with its parameter truth."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from core import match_pair
+from core.evaluate import mean_geodesic_error
+from core.maps import fm_from_p2p
+from core.nn import nearest_neighbors
+from core.pairmaps import prepare_shape
+from core.pairwise import shape_sampling
+from core.recovery import nearest_vertices, search_index
+from core.settings import Settings
+from core.synthetic import make_pair
+
+
+@pytest.fixture(scope="module")
+def pair():
+    a, b, truth_ab, truth_ba = make_pair(20000, 21000, seed=5, deform=0.6)
+    settings = Settings()
+    (clean_a, spec_a), (clean_b, spec_b) = (prepare_shape((s.vertices, s.faces), name, settings)
+                                            for s, name in ((a, "a"), (b, "b")))
+    assert len(clean_a.vertices) == len(a.vertices) and len(clean_b.vertices) == len(b.vertices)
+    sampling_a = shape_sampling(clean_a.vertices, clean_a.faces, spec_a.mass, settings)
+    return {"a": a, "b": b, "truth_ab": truth_ab, "truth_ba": truth_ba, "spec_a": spec_a, "spec_b": spec_b,
+            "index_a": sampling_a.search}
+
+
+def _ring(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    ends = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    graph = sp.csr_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])), shape=(n, n))
+    return ((graph + graph.T + sp.identity(n)) > 0).tocsr()
+
+
+def _embeddings(pair, k: int, noise: float, seed: int = 0):
+    """(points on a (N_a, k), queries from b (N_b, k)): ZoomOut's embedding of the functional map a -> b pulled back
+    by the true map b -> a, disturbed by ``noise`` times its norm (a map not yet refined)."""
+    evecs_a, evecs_b = pair["spec_a"].evecs[:, :k], pair["spec_b"].evecs[:, :k]
+    fm_ab = fm_from_p2p(pair["truth_ba"], evecs_a, evecs_b, pair["spec_b"].mass)
+    rng = np.random.default_rng(seed)
+    fm_ab = fm_ab + noise * np.linalg.norm(fm_ab) / k * rng.standard_normal(fm_ab.shape)
+    return evecs_a @ fm_ab.T, evecs_b
+
+
+# the chain's dense searches run at k >= 60 (the fit's size, ZoomOut's sizes, the latent embeddings); at k = 30 the
+# exhaustive answer of 0.8 % of the vertices jumps between near-symmetric regions (embedding distances within
+# 15 %), which the cell search finds for all but 0.76 % of them
+@pytest.mark.parametrize("k, noise", [(60, 0.0), (100, 0.0), (100, 0.3), (60, 0.3)])
+@pytest.mark.parametrize("queries", ["every vertex", "samples"])
+def test_the_cell_search_is_the_exhaustive_search(pair, k, noise, queries):
+    """>= 99 % of the answers are the exhaustive search's (core.nn), the others one ring from it, for a dense map
+    (the finest cells) and for the 1500 samples of an iteration (the coarsest)."""
+    points, queried = _embeddings(pair, k, noise)
+    if queries == "samples":
+        queried = queried[np.random.default_rng(1).choice(len(queried), 1500, replace=False)]
+    index = pair["index_a"]
+    assert index is not None and len(index.levels) >= 2
+    exact = nearest_neighbors(points, queried)
+    found = nearest_vertices(points, queried, index)
+    same = found == exact
+    assert same.mean() >= 0.99, f"{same.mean():.4f} of the answers are the exhaustive search's"
+    ring = _ring(pair["a"].faces, len(points))
+    off = np.flatnonzero(~same)
+    assert all(ring[exact[q], found[q]] for q in off), "an answer lies beyond one ring of the exhaustive one"
+
+
+def test_the_cell_search_keeps_to_the_allowed_vertices(pair):
+    """Images restricted to a region of a (a part's coverage of the reference), for the queries from the
+    vertices of b whose true image lies there."""
+    points, queried = _embeddings(pair, 60, 0.0)
+    allowed = pair["a"].vertices[:, 0] > np.median(pair["a"].vertices[:, 0])
+    queried = queried[allowed[pair["truth_ba"]]]
+    ids = np.flatnonzero(allowed)
+    exact = ids[nearest_neighbors(points[ids], queried)]
+    found = nearest_vertices(points, queried, pair["index_a"], allowed)
+    assert allowed[found].all()
+    assert (found == exact).mean() >= 0.99
+
+
+def test_every_vertex_lies_in_one_cell_of_each_level_and_in_its_neighbourhood(pair):
+    index = pair["index_a"]
+    n = len(pair["a"].vertices)
+    sizes = [len(level.samples) for level in index.levels]
+    assert sizes == sorted(sizes, reverse=True) and sizes[0] == Settings().zoomout_samples
+    for level in index.levels:
+        assert level.cell.shape == (n,) and level.cell.min() >= 0 and level.cell.max() < len(level.samples)
+        assert (level.cell[level.samples] == np.arange(len(level.samples))).all()
+        # a prefix of the finest level's farthest-point samples
+        assert (level.samples == index.levels[0].samples[: len(level.samples)]).all()
+        assert (np.sort(level.order) == np.arange(n)).all() and (np.diff(level.cell[level.order]) >= 0).all()
+        owner = np.repeat(np.arange(len(level.samples)), np.diff(level.near_indptr))
+        pairs = set(zip(owner.tolist(), level.order[level.near_indices].tolist(), strict=True))
+        assert all((c, v) in pairs for v, c in enumerate(level.cell.tolist()))
+
+
+def test_a_small_shape_is_searched_exhaustively():
+    a, _, _, _ = make_pair(1500, 1600, seed=2)
+    settings = Settings()
+    clean, spec = prepare_shape((a.vertices, a.faces), "a", settings)
+    assert shape_sampling(clean.vertices, clean.faces, spec.mass, settings).search is None
+    index = search_index(clean.vertices, clean.faces, np.arange(200))
+    points = spec.evecs[:, :20]
+    queries = points[::7] + 0.01
+    assert (nearest_vertices(points, queries, None) == nearest_neighbors(points, queries)).all()
+    assert (nearest_vertices(points, queries, index) == nearest_neighbors(points, queries)).mean() >= 0.99
+
+
+def test_the_chain_at_the_default_budget_is_as_accurate_as_on_every_vertex(pair):
+    """match_pair with the default samples and cell search against ZoomOut and every search on all vertices:
+    mean errors against the truth no more than 5 % worse, in both directions (on 1000 random vertices each)."""
+    a, b = pair["a"], pair["b"]
+    shapes = ((a.vertices, a.faces), (b.vertices, b.faces))
+    rng = np.random.default_rng(0)
+    rows_a, rows_b = rng.choice(len(a.vertices), 1000, replace=False), rng.choice(len(b.vertices), 1000, replace=False)
+    errors = {}
+    for name, settings in (("budget", Settings()), ("every vertex", Settings(zoomout_samples=0, search_budget=0))):
+        maps = match_pair(*shapes, settings=settings)
+        errors[name] = (
+            mean_geodesic_error(b.vertices, b.faces, maps.refined_ab, pair["truth_ab"][rows_a], rows_a=rows_a),
+            mean_geodesic_error(a.vertices, a.faces, maps.refined_ba, pair["truth_ba"][rows_b], rows_a=rows_b))
+    print("mean errors a -> b, b -> a:", errors)
+    # the sampled chain may end ahead (a -> b: 0.00234 against 0.00249, both a third of the vertex spacing): the
+    # budget must not cost accuracy
+    for budget, dense in zip(errors["budget"], errors["every vertex"], strict=True):
+        assert budget <= 1.05 * dense, errors
