@@ -7,14 +7,17 @@ instances; `--partial` cuts them) with an ROI ball around the reference's left a
 generated in the parent and handed to a child process that only runs `refine_collection`, so the child's
 peak resident memory (`getrusage(RUSAGE_CHILDREN).ru_maxrss`, interpreter and imports included) is the
 memory figure. The child reports every progress call; the longest gap between two calls is the
-"progress throughout" figure. Targets (issues 4 and 6): 10 full shapes of ~5k vertices in < 60 s;
-10 shapes of ~50k vertices in < 20 min with a peak < 8 GB. Figures are printed, not asserted.
+"progress throughout" figure. Targets (issues 4, 6 and 12): 10 full shapes of ~5k vertices in < 60 s; of ~50k
+vertices in < 3 min with a peak < 4 GB; of ~200k vertices in < 10 min with a peak < 8 GB and no gap between
+progress calls over 10 s. The load average is recorded at start and end (rerun when it exceeds 1 at start).
+Figures are printed, not asserted.
 
     .venv/bin/python bench/collection_scale.py [--shapes 10] [--vertices 5000] [--partial] [--json out.json]
 """
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -30,7 +33,8 @@ sys.path.insert(0, str(REPO_ROOT))
 from core import refine_collection  # noqa: E402
 from core.synthetic import ball_roi_faces, make_collection  # noqa: E402
 
-TARGETS = {5000: (60.0, None), 50000: (20 * 60.0, 8 * 2**30)}  # vertices -> (seconds, bytes)
+# vertices -> (seconds, bytes, longest progress gap in seconds)
+TARGETS = {5000: (60.0, None, None), 50000: (180.0, 4 * 2**30, None), 200000: (600.0, 8 * 2**30, 10.0)}
 
 
 def _worker(collection_path, partial, result_path):
@@ -55,6 +59,7 @@ def _worker(collection_path, partial, result_path):
 
 
 def run(n_shapes, n_vertices, partial, seed):
+    load_start = os.getloadavg()
     t = time.perf_counter()
     coll = make_collection(n_shapes, n_vertices, seed=seed, partial=partial)
     generate_seconds = time.perf_counter() - t
@@ -94,6 +99,8 @@ def run(n_shapes, n_vertices, partial, seed):
         "longest_progress_gap_seconds": float(gaps[worst]),
         "longest_gap_after": calls[worst - 1]["message"] if worst > 0 else "start",
         "warnings": summary["warnings"],
+        "load_average_start": list(load_start),
+        "load_average_end": list(os.getloadavg()),
     }
 
 
@@ -120,12 +127,17 @@ def main(argv=None):
     print(f"peak memory of the child (ru_maxrss): {fig['peak_rss_bytes'] / 2**20:.0f} MiB")
     print(f"progress: {fig['progress_calls']} calls, longest gap {fig['longest_progress_gap_seconds']:.1f} s "
           f"(after '{fig['longest_gap_after']}')")
-    target_seconds, target_bytes = TARGETS.get(args.vertices, (None, None))
+    print("load average at start / end: " + " ".join(f"{x:.2f}" for x in fig["load_average_start"]) + " / "
+          + " ".join(f"{x:.2f}" for x in fig["load_average_end"]))
+    target_seconds, target_bytes, target_gap = TARGETS.get(args.vertices, (None, None, None))
     if target_seconds is not None and not args.partial and args.shapes == 10:
         print(f"target time < {target_seconds:.0f} s: {'PASS' if fig['seconds'] < target_seconds else 'FAIL'}")
         if target_bytes is not None:
             ok = fig["peak_rss_bytes"] < target_bytes
             print(f"target memory < {target_bytes / 2**30:.0f} GiB: {'PASS' if ok else 'FAIL'}")
+        if target_gap is not None:
+            ok = fig["longest_progress_gap_seconds"] <= target_gap
+            print(f"target progress gap <= {target_gap:.0f} s: {'PASS' if ok else 'FAIL'}")
     if fig["warnings"]:
         print("warnings:\n  " + "\n  ".join(fig["warnings"]))
     if args.json:

@@ -171,7 +171,8 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
         used = sorted({x for pair in full_pairs for x in pair})
         tasks = [Task(_full_shape_task, (prepared[x], settings), f"ready-{x}", f"descriptors of {members[x].name}")
                  for x in used]
-        ready = dict(zip(used, runner.run(tasks), strict=True))
+        # a large mesh's descriptors and operators take seconds: each shape done is reported
+        ready = dict(zip(used, runner.run(tasks, lambda count, total, label: report(0.15, label)), strict=True))
     fm_to_ref: dict[int, np.ndarray] = {}  # fitted fm_x0 of the reference's pairs
     done = [0]
 
