@@ -120,16 +120,26 @@ def consistent_zoomout(
         # queries at the samples, images among all vertices: images restricted to samples cost pairwise
         # ZoomOut 1-60 % on some edges (bench/README.md, ZoomOut ablation)
         emb = [rows[i][:, :k] @ cclb.Y[i] for i in range(n)]
-        emb_all = [evecs[i][:, :k] @ cclb.Y[i] for i in range(n)]
         if local is not None:
             Z, local_cclb, blocks = _local_step(local, local_rows, maps, weights)
             emb = [np.hstack([e, beta * blocks.get(i, np.zeros((len(e), local.m)))]) for i, e in enumerate(emb)]
-            emb_all = [np.hstack([e, beta * (local.evecs[i] @ Z[i] if i in Z else np.zeros((len(e), local.m)))])
-                       for i, e in enumerate(emb_all)]
+        # every vertex's embedding, one shape at a time in float32 (what the search compares in): a collection of
+        # 200k-vertex scans holds them all at once
+        emb_all = [_embedding(evecs[i][:, :k], cclb.Y[i], local, Z, beta, i) for i in range(n)]
         maps = _images(maps, emb, emb_all, targets or {}, searches or [None] * n)
         if progress is not None:
             progress(k)
     return ConsistentMaps(cclb.Y, Z, sizes[-1], list(sizes), maps, cclb, local_cclb)
+
+
+def _embedding(evecs: np.ndarray, y: np.ndarray, local: LocalBasis | None, Z: dict | None, beta: float, i: int
+               ) -> np.ndarray:
+    """(N_i, m [+ M']) float32: Phi_i Y_i, and beta Psi_i Z_i beside it in the roi stage (zeros on a shape without
+    localized harmonics)."""
+    emb = evecs @ y
+    if local is not None:
+        emb = np.hstack([emb, beta * (local.evecs[i] @ Z[i] if i in Z else np.zeros((len(emb), local.m)))])
+    return emb.astype(np.float32)
 
 
 def _images(maps: dict, emb: list, emb_all: list, targets: dict, searches: list) -> dict:
@@ -167,7 +177,7 @@ def _local_step(local: LocalBasis, local_rows: dict, maps: dict, weights):
 class Stages:
     """Result of :func:`consistent_stages`.
 
-    embeddings : {stage: per shape the (N_i, d) latent embedding its dense vertex maps are read from};
+    embeddings : {stage: per shape the (N_i, d) float32 latent embedding its dense vertex maps are read from};
     global_latent : per shape the groupwise stage's (k, m) latent basis Y_i (ROI-independent: what a rerun with
     another ROI may reuse); cclb : the groupwise stage's last CCLB, None when global_latent was given;
     local_cclb : the roi stage's last localized CCLB, or None.
@@ -197,7 +207,9 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
     # partial: near-exact extrinsic maps, which coarser sizes only blur (module docstring)
     sizes = schedule(k_final if partial or not settings.cclb_k_init else min(settings.cclb_k_init, k_final), k_final,
                      settings.cclb_step)
-    evecs = [m.spectrum.evecs[:, :k_final] / np.sqrt(m.ratio) for m in members]
+    # a copy only where the units change: the eigenvectors of 10 scans of 200k vertices take 1.6 GB
+    evecs = [m.spectrum.evecs[:, :k_final] / np.sqrt(m.ratio) if m.ratio != 1 else m.spectrum.evecs[:, :k_final]
+             for m in members]
     evals = [m.spectrum.evals[:k_final] / m.ratio for m in members]
     samples = [_samples(m, settings) for m in members]
     searches = [None if m.sampling is None else m.sampling.search for m in members]
@@ -219,7 +231,8 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
                                  weights=settings.cycle_weights, targets=_targets(network, covered),
                                  searches=searches, progress=lambda k: step(k, "groupwise"))
         global_latent, cclb = run.Y, run.cclb
-    embeddings = {"groupwise": [e @ y for e, y in zip(evecs, global_latent, strict=True)]}
+    embeddings = {"groupwise": [_embedding(e, y, None, None, 0.0, i)
+                                for i, (e, y) in enumerate(zip(evecs, global_latent, strict=True))]}
     if last_stage != "roi":
         return Stages(embeddings, global_latent, cclb, None)
     with_roi = _local_network(local, network)
@@ -241,11 +254,8 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
                                  ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta,
                                  targets=_targets(network, covered), searches=searches,
                                  progress=lambda k: step(k, "roi"))
-    embeddings["roi"] = [
-        np.hstack([e[:, :roi_run.k] @ y,
-                   beta * (basis.evecs[i] @ roi_run.Z[i] if i in basis.evecs else np.zeros((len(e), basis.m)))])
-        for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))
-    ]
+    embeddings["roi"] = [_embedding(e[:, :roi_run.k], y, basis, roi_run.Z, beta, i)
+                         for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))]
     return Stages(embeddings, global_latent, cclb, roi_run.local_cclb)
 
 

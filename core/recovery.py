@@ -97,7 +97,9 @@ def _cell_level(vertices: np.ndarray, ends: np.ndarray, samples: np.ndarray) -> 
         reach = ((reach @ adjacency) > 0).astype(np.int32)
     near = ((reach @ members) > 0).tocsr()
     near.sort_indices()
-    return CellLevel(samples, cell, order, near.indptr.astype(np.int64), near.indices.astype(np.int64),
+    # int32 positions: each vertex is in the neighbourhoods of ~19 cells per level (0.9 GB for 10 meshes of 200k in
+    # int64)
+    return CellLevel(samples, cell, order, near.indptr.astype(np.int64), near.indices.astype(np.int32),
                      (reach > 0).tocsr())
 
 
