@@ -34,16 +34,29 @@ def nearest_neighbors(points: np.ndarray, queries: np.ndarray, *, method: str = 
     raise ValueError(f"method must be 'auto', 'kdtree' or 'brute', got {method!r}")
 
 
-def _brute_force(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
-    # argmin |x - y|^2 = argmax (x.y - |y|^2 / 2), |x|^2 being constant per query: with the half squared norms as
-    # one more coordinate of the points (and 1 of the queries) each block is one GEMM and one argmax, without a
-    # pass to subtract them (15-40 % of the search on FAUST-sized blocks)
+def augmented_points(points: np.ndarray) -> np.ndarray:
+    """(n, d + 1) float32 rows [x, -|x|^2 / 2] of points (n, d): the nearest row to q maximises its product with
+    augmented_queries' [q, 1]."""
     n, d = points.shape
     p = np.empty((n, d + 1), dtype=np.float32)
     p[:, :d] = points
     p[:, d] = -0.5 * np.einsum("nd,nd->n", p[:, :d], p[:, :d])
-    q = np.ones((len(queries), d + 1), dtype=np.float32)
-    q[:, :d] = queries
+    return p
+
+
+def augmented_queries(queries: np.ndarray) -> np.ndarray:
+    """(m, d + 1) float32 rows [q, 1] of queries (m, d)."""
+    q = np.ones((len(queries), queries.shape[1] + 1), dtype=np.float32)
+    q[:, :-1] = queries
+    return q
+
+
+def _brute_force(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    # argmin |x - y|^2 = argmax (x.y - |y|^2 / 2), |x|^2 being constant per query: with the half squared norms as
+    # one more coordinate of the points (and 1 of the queries) each block is one GEMM and one argmax, without a
+    # pass to subtract them (15-40 % of the search on FAUST-sized blocks)
+    n = len(points)
+    p, q = augmented_points(points), augmented_queries(queries)
     out = np.empty(len(q), dtype=np.int64)
     block = max(1, _BLOCK_ELEMENTS // max(1, n))
     for start in range(0, len(q), block):

@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .nn import _BLOCK_ELEMENTS, nearest_neighbors
+from .nn import _BLOCK_ELEMENTS, augmented_points, augmented_queries, nearest_neighbors
 
 QUERIES_PER_CELL = 16  # a search's level has about this many queries per cell (SearchIndex.level)
 NEAR_RINGS = 2  # rings of cells around a query's nearest sample searched
@@ -124,15 +124,13 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     if points.ndim != 2 or queries.ndim != 2 or points.shape[1] != queries.shape[1] or len(points) != index.n:
         raise ValueError(f"points {points.shape} (an index of {index.n} vertices) and queries {queries.shape} must be "
                          f"2-D with equal widths")
-    p = _augmented(points)
-    q = np.ones((len(queries), p.shape[1]), dtype=np.float32)
-    q[:, :-1] = queries
+    q = augmented_queries(queries)
     level = index.level(len(queries))
     samples = level.samples if allowed is None else level.samples[allowed[level.samples]]
     if len(samples) < 2:
         return nearest_vertices(points, queries, None, allowed)
-    first, second = (level.cell[samples[h]] for h in _nearest_two(p[samples], q))
-    rows = p[level.order]
+    first, second = (level.cell[samples[h]] for h in _nearest_two(augmented_points(points[samples]), q))
+    rows = augmented_points(points[level.order])
     kept = None if allowed is None else allowed[level.order]
     found, score = _fine(rows, q, first, level, kept)
     # a query whose second nearest sample lies beyond the first one's neighbourhood sits between two regions
@@ -143,15 +141,6 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
         better = other_score > score[far]
         found[far[better]] = other[better]
     return level.order[found]
-
-
-def _augmented(points: np.ndarray) -> np.ndarray:
-    """(N, d + 1) float32 rows [x, -|x|^2 / 2]: the nearest row to q maximises [x, -|x|^2 / 2] . [q, 1]."""
-    n, d = points.shape
-    p = np.empty((n, d + 1), dtype=np.float32)
-    p[:, :d] = points
-    p[:, d] = -0.5 * np.einsum("nd,nd->n", p[:, :d], p[:, :d])
-    return p
 
 
 def _nearest_two(p_rows: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -206,9 +206,7 @@ def _select_only(obj, vertex: int) -> None:
     me = obj.data
     if obj.mode == "EDIT":
         bm = bmesh.from_edit_mesh(me)
-        for elements in (bm.verts, bm.edges, bm.faces):
-            for element in elements:
-                element.select = False
+        mesh_io.deselect_all(bm)
         bm.verts.ensure_lookup_table()
         bm.verts[vertex].select = True
         bm.select_flush_mode()

@@ -204,14 +204,19 @@ def remove_roi(obj, attribute: str = ROI_ATTRIBUTE) -> bool:
     return True
 
 
+def deselect_all(bm) -> None:
+    """Clear the selection of every vertex, edge and face of an Edit Mode BMesh."""
+    for elements in (bm.verts, bm.edges, bm.faces):
+        for element in elements:
+            element.select = False
+
+
 def select_faces(obj, faces: np.ndarray) -> None:
     """Make exactly the (P,) bool `faces` selected (with their edges and vertices), in either mode."""
     me = obj.data
     if obj.mode == "EDIT":
         bm = bmesh.from_edit_mesh(me)
-        for elements in (bm.verts, bm.edges, bm.faces):
-            for element in elements:
-                element.select = False
+        deselect_all(bm)
         for face, inside in zip(bm.faces, faces.tolist(), strict=True):
             if inside:
                 face.select_set(True)
