@@ -32,6 +32,7 @@ status is 0.
 """
 
 import argparse
+import dataclasses
 import importlib.metadata
 import json
 import os
@@ -106,6 +107,7 @@ LABELS = {
     "roi": "roi (ours)",
     "pyfm_czo": "pyFM consistent ZO",
     "pyfm_zoomout": "pyFM pairwise ZO",
+    "placed_alone": "pairwise + placed alone",
 }
 
 
@@ -431,7 +433,8 @@ def run_collection(col, method, every, with_pyfm_pairwise):
 
     result, ours_wall = run_ours(col, roi_faces, col.settings)
     timings = {k: float(v) for k, v in result.diagnostics["timings"].items()}
-    print(f"ours ({sizes(col.settings)}): {ours_wall:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in timings.items())
+    method_name = "scans placed together" if col.partial else sizes(col.settings)
+    print(f"ours ({method_name}): {ours_wall:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in timings.items())
           + ", the rest: the roi stage's vertex maps)", flush=True)
     failed = {col.names[i]: reason for i, reason in result.failed.items()}
     for name, reason in failed.items():
@@ -461,7 +464,17 @@ def run_collection(col, method, every, with_pyfm_pairwise):
         rows = {stage: {e: result.vertex_map(*e, stage=stage) for e in result.edges} for stage in OUR_STAGES}
     labels = {row: LABELS[row] for row in rows}
     for stage in ("groupwise", "roi"):
-        labels[stage] = f"{LABELS[stage]} {sizes(col.settings)}"
+        # a partial collection's stages place the scans together (core.synchronize): no basis sizes to name
+        labels[stage] = LABELS[stage] if col.partial else f"{LABELS[stage]} {sizes(col.settings)}"
+    if col.partial:
+        # the groupwise stages' joint placement without what makes it groupwise (the scans' overlaps) or ROI-focused:
+        # each scan placed alone from its pairwise map, the same extrinsic polish
+        alone, alone_wall = run_ours(col, roi_faces, dataclasses.replace(col.settings, sync_coupling=0.0,
+                                                                         sync_roi_weight=0.0), "groupwise")
+        rows["placed_alone"] = {(i, 0): alone.vertex_map(i, 0, stage="groupwise") for i in instances}
+        labels["placed_alone"] = LABELS["placed_alone"]
+        seconds["placed_alone"] = alone_wall
+        print(f"ours, each scan placed alone: {alone_wall:.1f} s", flush=True)
 
     # pyFM on the shapes we refined (a failed instance has no initial maps), re-indexed 0..n-1
     alive = [0, *instances]
@@ -545,19 +558,22 @@ def run_collection(col, method, every, with_pyfm_pairwise):
 
 def partial_targets(mean):
     """Issue 11's targets for a partial collection (/ sqrt(area)): the roi stage's ROI error <= 0.85 x the
-    pairwise stage's (<= the pairwise stage's where that is below 0.005) and < the groupwise stage's; the roi
-    and groupwise all-vertex errors <= the pairwise stage's."""
-    r, g, p = (mean[s] for s in ("roi", "groupwise", "pairwise"))
+    pairwise stage's (<= the pairwise stage's where that is below 0.005), < the groupwise stage's and < the
+    pairwise maps' with the same extrinsic polish (each scan placed alone); the roi and groupwise all-vertex errors
+    <= the pairwise stage's."""
+    r, g, p, a = (mean[s] for s in ("roi", "groupwise", "pairwise", "placed_alone"))
     if p["area_roi"] is None:  # no instance has ROI truth rows
-        roi_bound, roi_vs_pairwise, roi_vs_groupwise = None, False, False
+        roi_bound, roi_vs_pairwise, roi_vs_groupwise, roi_vs_alone = None, False, False, False
     else:
         roi_bound = p["area_roi"] * (1.0 if p["area_roi"] < PARTIAL_ROI_FLOOR else PARTIAL_ROI_RATIO)
         roi_vs_pairwise = bool(r["area_roi"] <= roi_bound)
         roi_vs_groupwise = bool(r["area_roi"] < g["area_roi"])
+        roi_vs_alone = bool(r["area_roi"] < a["area_roi"])
     return {
         "roi_within_pairwise_bound_on_roi": roi_vs_pairwise,
         "roi_pairwise_bound": roi_bound,
         "roi_below_groupwise_on_roi": roi_vs_groupwise,
+        "roi_below_placed_alone_on_roi": roi_vs_alone,
         "roi_all_within_pairwise": bool(r["area_all"] <= p["area_all"]),
         "groupwise_all_within_pairwise": bool(g["area_all"] <= p["area_all"]),
     }
@@ -680,8 +696,10 @@ def print_record(key, record):
                 else f"{PARTIAL_ROI_RATIO} x pairwise")
         print(f"target {key}: roi ROI error {num(r['area_roi'], 0, 4)} <= {rule} = {num(bound, 0, 4)} : "
               f"{verdict[tg['roi_within_pairwise_bound_on_roi']]}")
-        print(f"target {key}: roi ROI error {num(r['area_roi'], 0, 4)} < groupwise {num(g['area_roi'], 0, 4)} : "
+        print(f"target {key}: roi ROI error {num(r['area_roi'], 0, 5)} < groupwise {num(g['area_roi'], 0, 5)} : "
               f"{verdict[tg['roi_below_groupwise_on_roi']]}")
+        print(f"target {key}: roi ROI error {num(r['area_roi'], 0, 5)} < pairwise + placed alone "
+              f"{num(mean['placed_alone']['area_roi'], 0, 5)} : {verdict[tg['roi_below_placed_alone_on_roi']]}")
         print(f"target {key}: roi all-vertex error {r['area_all']:.4f} <= pairwise {p['area_all']:.4f} : "
               f"{verdict[tg['roi_all_within_pairwise']]}")
         print(f"target {key}: groupwise all-vertex error {g['area_all']:.4f} <= pairwise {p['area_all']:.4f} : "

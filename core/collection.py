@@ -17,12 +17,13 @@ import numpy as np
 
 from .diskcache import DiskCache, content_key
 from .executor import Failure, InProcess, Task
-from .groupwise import consistent_stages, placed_part, trusted_vertices
+from .groupwise import consistent_stages
 from .lmh import LocalHarmonics
 from .mesh import MeshError, face_areas
 from .network import (
     Member,
     check_initial_maps,
+    compose,
     match_network,
     network_edges,
     reaching,
@@ -34,6 +35,7 @@ from .pairwise import prepare_shape, shape_sampling
 from .result import STAGES, CollectionResult
 from .roi import RoiError, band_size, faces_inside, reference_roi, shape_local_harmonics, transfer_roi
 from .settings import Settings
+from .synchronize import placed_part, synchronized_stages
 
 LAST_STAGES = ("pairwise", "groupwise", "roi")  # where refine_collection may stop
 
@@ -162,13 +164,20 @@ def refine_collection(
         roi_masks, roi_functions = transfer_roi(roi_0, members, refined, paths, settings, warnings, names_in)
         timings["roi_transfer"] = time.perf_counter() - t
 
+        # a partial collection's roi stage weighs the ROI carried to each scan (core.synchronize); the localized
+        # harmonics are the full shapes' roi stage's
         t = time.perf_counter()
-        tasks = [Task(lmh_task, (prepared_handles[order[i]], names_in[i], roi_masks[i], settings,
-                                 band_size(member, members[0], settings.lmh_complement)), f"lmh-{order[i]}",
-                      f"localized harmonics on {names_in[i]}") for i, member in enumerate(members)]
-        lmh_handles = runner.run(tasks, lambda count, total, label: report(0.78 + 0.1 * count / total, label))
-        for i, (harmonics, info) in enumerate(runner.fetch(lmh_handles)):
-            warnings.extend(info.pop("warnings"))
+        if partial:
+            found = [(None, {"lmh": None})] * n
+        else:
+            tasks = [Task(lmh_task, (prepared_handles[order[i]], names_in[i], roi_masks[i], settings,
+                                     band_size(member, members[0], settings.lmh_complement)), f"lmh-{order[i]}",
+                          f"localized harmonics on {names_in[i]}") for i, member in enumerate(members)]
+            lmh_handles = runner.run(tasks, lambda count, total, label: report(0.78 + 0.1 * count / total, label))
+            found = runner.fetch(lmh_handles)
+        for i, (harmonics, info) in enumerate(found):
+            info = dict(info)
+            warnings.extend(info.pop("warnings", []))
             local.append(harmonics)
             member = members[i]
             info["roi_area"] = float(face_areas(member.vertices, member.faces)[faces_inside(member.faces,
@@ -180,21 +189,44 @@ def refine_collection(
                 if fraction < 0.5:
                     warnings.append(f"{names_in[i]}: this scan covers only {100 * fraction:.0f} % of the ROI")
             shape_diag.append(info)
-        timings["lmh"] = time.perf_counter() - t
+        if not partial:
+            timings["lmh"] = time.perf_counter() - t
 
     embeddings, global_cclb, local_cclb, groupwise_status = {}, None, None, None
-    mass_0 = members[0].spectrum.mass
-    roi_share = float(mass_0[roi_0].sum() / mass_0.sum())
-    if last_stage != "pairwise":
+    # a partial scan matched to the reference: placed onto it by its pairwise map (the pairwise point maps project
+    # it there), and by the groupwise stages together with the other scans (core.synchronize)
+    scales = {i: edge_info.get((order[i], 0), {}).get("diagnostics", {}).get("scale", 1.0) for i in range(1, n)}
+    placed_scans = [i > 0 and parts[order[i]] and (i, 0) in refined and covered.get(i) is not None for i in range(n)]
+    placed = [placed_part(members[i], members[0], refined[(i, 0)], scales[i]) if placed_scans[i] else None
+              for i in range(n)]
+    trusted: dict = {}
+    synchronization = None
+    if last_stage != "pairwise" and partial:
+        t = time.perf_counter()
+        report(0.9, "scans placed together")
+        to_reference = {(i, 0): refined[(i, 0)] if (i, 0) in refined else compose(refined, paths[(i, 0)], members[i].n)
+                        for i in range(1, n)}
+        synced = synchronized_stages(members, to_reference, placed_scans, scales, settings, last_stage,
+                                     roi_functions if last_stage == "roi" else None,
+                                     lambda f, m: report(0.9 + 0.1 * f, m))
+        embeddings, trusted = synced.embeddings, synced.trusted
+        synchronization = {"overlaps": [{"shapes": [order[a], order[b]], "vertices": count}
+                                        for a, b, count in synced.overlaps],
+                           "kept": {stage: {names_in[i]: float(keep.mean()) for i, keep in enumerate(kept)
+                                            if keep is not None} for stage, kept in trusted.items()}}
+        groupwise_status = "computed"
+        timings["synchronization"] = time.perf_counter() - t
+    elif last_stage != "pairwise":
         t = time.perf_counter()
         report(0.9, "consistent refinement")
-        parts_in = [parts[i] for i in order]
         # given initial maps are not cached: neither is what follows from them
         cached = disk is not None and initial_maps is None
-        key = _groupwise_key(members, names_in, parts_in, pair_landmarks, settings) if cached else None
+        key = _groupwise_key(members, names_in, [parts[i] for i in order], pair_landmarks, settings) if cached else None
         held = None if key is None else disk.load(key)
-        stages = consistent_stages(members, refined, local, parts_in, settings, last_stage, roi_share, warnings,
-                                   covered, lambda f, m: report(0.9 + 0.1 * f, m),
+        mass_0 = members[0].spectrum.mass
+        roi_share = float(mass_0[roi_0].sum() / mass_0.sum())
+        stages = consistent_stages(members, refined, local, settings, last_stage, roi_share, warnings,
+                                   lambda f, m: report(0.9 + 0.1 * f, m),
                                    None if held is None else [held[f"Y_{i}"] for i in range(n)])
         embeddings, local_cclb = stages.embeddings, stages.local_cclb
         if held is None:
@@ -206,15 +238,6 @@ def refine_collection(
             global_cclb = json.loads(str(held["cclb"]))
         groupwise_status = "computed" if held is None else "cached"
         timings["cclb"] = time.perf_counter() - t
-    # partial: each part placed onto the reference by its pairwise map (the pairwise point maps project it there)
-    # and the part vertices whose near-exact pairwise image the groupwise stages keep (core.groupwise)
-    placed, trusted = [None] * n, [None] * n
-    for i in range(1, n):
-        if parts[order[i]] and (i, 0) in refined and covered.get(i) is not None:
-            scale = edge_info.get((order[i], 0), {}).get("diagnostics", {}).get("scale", 1.0)
-            placed[i] = placed_part(members[i], members[0], refined[(i, 0)], scale)
-            if last_stage != "pairwise":
-                trusted[i] = trusted_vertices(placed[i], members[0], refined[(i, 0)], settings.partial_trust_tol)
     report(1.0, "done")
 
     diagnostics = {
@@ -228,6 +251,7 @@ def refine_collection(
         "last_stage": last_stage,
         "pairwise_edges": [{"shapes": [a, b], **e} for (a, b), e in sorted(edge_info.items())],
         "groupwise_stage": groupwise_status,
+        "synchronization": synchronization,
     }
     return CollectionResult(
         names=names,

@@ -11,12 +11,8 @@ the block beta Psi_i Z_i (seed Eq. 7), so the ROI's harmonics steer the maps at 
 harmonics keep them coherent outside it. The dense vertex maps are recovered afterwards from the final
 embeddings (core.cclb.latent_p2p), one pair at a time, where they are asked for.
 
-Partial collections (issue 11 item 2): the extrinsic pairwise maps of the parts are near-exact, and the
-coarse sizes of the schedule blur them for good (on the demo's partial collection, from k = 20: mean error
-0.0107 vs 0.0054 from k = K), so the refinement runs at the final size only; a part's images of the reference
-are the reference vertices it covers; and the part vertices whose pairwise image a smooth deformation of the
-part reproduces (:func:`trusted_vertices`, a data-free confidence) keep it: the part's Neumann eigenbasis
-cannot resolve the reference's functions near its cut, where the latent recovery alone loses up to 2x.
+A partial collection's groupwise and roi stages are core.synchronize's (a part's eigenbasis does not resolve
+the reference's functions near its cut).
 """
 
 from __future__ import annotations
@@ -25,17 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .align import rigid_fit
 from .cclb import CCLB, consistent_latent_basis
 from .maps import fm_from_p2p
-from .network import cclb_edges, reaching
+from .network import reaching
 from .pairwise import shape_sampling
 from .recovery import nearest_vertices
 from .roi import support
 from .sampling import farthest_point_sampling
 from .settings import Settings
-
-TRUST_FIELD_K = 20  # part eigenfunctions spanning the smooth deformation that tests a pairwise image
 
 
 @dataclass(frozen=True)
@@ -89,7 +82,6 @@ def consistent_zoomout(
     weights="adjacency",
     local: LocalBasis | None = None,
     beta: float = 1.0,
-    targets: dict | None = None,
     searches: list | None = None,
     progress=None,
 ) -> ConsistentMaps:
@@ -99,10 +91,9 @@ def consistent_zoomout(
     vertex ids the iterations run on; maps : {(i, j): (s_i,) vertex ids on j}, the vertex map i -> j at
     samples[i] (the network's edges; any vertex of j, e.g. from the pairwise stage). sizes : ascending basis
     sizes. ratio : latent size m = max(1, int(ratio * k)) (pyFM's cclb_ratio). weights : CCLB edge weights.
-    local : the roi stage's localized harmonics (None: global only); beta weights their block.
-    targets : optional {(i, j): (N_j,) bool}, the vertices of j that may be images of the edge (i, j) (the part
-    of j a partial shape i covers). searches : optional n search indices (core.recovery; None entries: exhaustive)
-    for the images. progress : optional callable(k) after each size.
+    local : the roi stage's localized harmonics (None: global only); beta weights their block. searches :
+    optional n search indices (core.recovery; None entries: exhaustive) for the images. progress : optional
+    callable(k) after each size.
     """
     n = len(evecs)
     maps = {e: np.asarray(p, dtype=np.int64) for e, p in maps.items()}
@@ -126,7 +117,7 @@ def consistent_zoomout(
         # every vertex's embedding, one shape at a time in float32 (what the search compares in): a collection of
         # 200k-vertex scans holds them all at once
         emb_all = [_embedding(evecs[i][:, :k], cclb.Y[i], local, Z, beta, i) for i in range(n)]
-        maps = _images(maps, emb, emb_all, targets or {}, searches or [None] * n)
+        maps = _images(maps, emb, emb_all, searches or [None] * n)
         if progress is not None:
             progress(k)
     return ConsistentMaps(cclb.Y, Z, sizes[-1], list(sizes), maps, cclb, local_cclb)
@@ -142,16 +133,12 @@ def _embedding(evecs: np.ndarray, y: np.ndarray, local: LocalBasis | None, Z: di
     return emb.astype(np.float32)
 
 
-def _images(maps: dict, emb: list, emb_all: list, targets: dict, searches: list) -> dict:
+def _images(maps: dict, emb: list, emb_all: list, searches: list) -> dict:
     """{(i, j): (s_i,) the vertex of j nearest to each sample of i in the embeddings}, the edges into one shape
-    searched together where their targets agree (one pass over that shape's vertices serves them all)."""
+    searched together (one pass over that shape's vertices serves them all)."""
     out, groups = {}, {}
     for i, j in maps:
-        allowed = targets.get((i, j))
-        if allowed is None:
-            groups.setdefault(j, []).append(i)
-        else:
-            out[(i, j)] = nearest_vertices(emb_all[j], emb[i], searches[j], allowed)
+        groups.setdefault(j, []).append(i)
     for j, sources in groups.items():
         found = nearest_vertices(emb_all[j], np.vstack([emb[i] for i in sources]), searches[j])
         for i, part in zip(sources, np.split(found, np.cumsum([len(emb[i]) for i in sources])[:-1]), strict=True):
@@ -189,34 +176,29 @@ class Stages:
     local_cclb: CCLB | None
 
 
-def consistent_stages(members, refined, local, parts, settings: Settings, last_stage: str, roi_share: float,
-                      warnings: list, covered: dict | None = None, report=None, global_latent: list | None = None
-                      ) -> Stages:
-    """The groupwise stage (global harmonics) and, with last_stage "roi", the roi stage (global and localized).
+def consistent_stages(members, refined, local, settings: Settings, last_stage: str, roi_share: float,
+                      warnings: list, report=None, global_latent: list | None = None) -> Stages:
+    """The groupwise stage (global harmonics) and, with last_stage "roi", the roi stage (global and localized) of a
+    collection of full shapes.
 
-    members : the refined shapes (core.network.Member, shape 0 the reference); refined : their EdgeMaps; parts :
-    per shape, whether it may be a partial scan (a collection with one is run as a partial collection);
+    members : the refined shapes (core.network.Member, shape 0 the reference); refined : their EdgeMaps;
     local : per shape its LocalHarmonics or None (no ROI on it); roi_share : the ROI's share of the reference's
-    area; covered : in a partial collection {i: (N_0,) bool} the reference vertices part i covers (its edge
-    i -> 0 takes images there only). report : optional callable(fraction of this step in [0, 1], message), called
-    after every basis size. global_latent : the groupwise stage's latent bases of an earlier run on the same
-    shapes, pairwise maps and settings (Stages.global_latent): that stage is then not run again.
+    area. report : optional callable(fraction of this step in [0, 1], message), called after every basis size.
+    global_latent : the groupwise stage's latent bases of an earlier run on the same shapes, pairwise maps and
+    settings (Stages.global_latent): that stage is then not run again.
     """
     k_final = settings.consistent_k
-    partial = any(parts)
-    # partial: near-exact extrinsic maps, which coarser sizes only blur (module docstring)
-    sizes = schedule(k_final if partial or not settings.cclb_k_init else min(settings.cclb_k_init, k_final), k_final,
+    sizes = schedule(min(settings.cclb_k_init, k_final) if settings.cclb_k_init else k_final, k_final,
                      settings.cclb_step)
-    # a copy only where the units change: the eigenvectors of 10 scans of 200k vertices take 1.6 GB
-    evecs = [m.spectrum.evecs[:, :k_final] / np.sqrt(m.ratio) if m.ratio != 1 else m.spectrum.evecs[:, :k_final]
-             for m in members]
-    evals = [m.spectrum.evals[:k_final] / m.ratio for m in members]
+    # views, not copies: the eigenvectors of 10 scans of 200k vertices take 1.6 GB
+    evecs = [m.spectrum.evecs[:, :k_final] for m in members]
+    evals = [m.spectrum.evals[:k_final] for m in members]
     samples = [_samples(m, settings) for m in members]
     searches = [None if m.sampling is None else m.sampling.search for m in members]
-    network = cclb_edges(refined, members, parts)
+    network = sorted(refined)
     start = {(i, j): refined.on((i, j), samples[i]) for i, j in network}
     # the roi stage's sizes follow the groupwise stage's in the progress fraction
-    roi_sizes = schedule(k_final if partial else min(settings.roi_k_init, k_final), k_final, settings.cclb_step)
+    roi_sizes = schedule(min(settings.roi_k_init, k_final), k_final, settings.cclb_step)
     steps = (len(sizes) if global_latent is None else 0) + (len(roi_sizes) if last_stage == "roi" else 0)
     done = [0]
 
@@ -228,8 +210,8 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
     cclb = None
     if global_latent is None:
         run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
-                                 weights=settings.cycle_weights, targets=_targets(network, covered),
-                                 searches=searches, progress=lambda k: step(k, "groupwise"))
+                                 weights=settings.cycle_weights, searches=searches,
+                                 progress=lambda k: step(k, "groupwise"))
         global_latent, cclb = run.Y, run.cclb
     embeddings = {"groupwise": [_embedding(e, y, None, None, 0.0, i)
                                 for i, (e, y) in enumerate(zip(evecs, global_latent, strict=True))]}
@@ -246,51 +228,14 @@ def consistent_stages(members, refined, local, parts, settings: Settings, last_s
     # of the head's truth rows exact after ZoomOut, 30 % after the groupwise stage), and the ROI needs those
     start = {(i, j): refined.on((i, j), samples_roi[i]) for i, j in network}
     # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
-    # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI. A partial
-    # collection keeps the block weak (Settings.latent_beta_partial): a cut ROI's harmonics match the reference's
-    # poorly, and the ROI samples carry the stage's focus there
-    beta = (settings.latent_beta_partial if partial else settings.latent_beta) * np.sqrt(roi_share)
+    # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI
+    beta = settings.latent_beta * np.sqrt(roi_share)
     roi_run = consistent_zoomout(evecs, evals, samples_roi, start, roi_sizes,
                                  ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta,
-                                 targets=_targets(network, covered), searches=searches,
-                                 progress=lambda k: step(k, "roi"))
+                                 searches=searches, progress=lambda k: step(k, "roi"))
     embeddings["roi"] = [_embedding(e[:, :roi_run.k], y, basis, roi_run.Z, beta, i)
                          for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))]
     return Stages(embeddings, global_latent, cclb, roi_run.local_cclb)
-
-
-def _targets(network, covered: dict | None) -> dict | None:
-    """{(i, 0): (N_0,) bool} the reference vertices each part covers (None: a full collection)."""
-    if not covered:
-        return None
-    return {(i, j): covered[i] for i, j in network if j == 0 and covered.get(i) is not None}
-
-
-def placed_part(part, reference, p2p: np.ndarray, scale: float = 1.0) -> np.ndarray:
-    """(N_part, 3) the part's vertices carried onto its pairwise images p2p (vertex ids on the reference) by a
-    smooth deformation, in the reference's frame and units. scale: the part's units per reference unit (its pair's
-    estimated scale); the part is brought to the reference's units first.
-
-    The deformation is the rigid motion best carrying the part onto its images plus the mass-weighted
-    least-squares displacement spanned by the part's first TRUST_FIELD_K eigenfunctions (as in the extrinsic
-    refinement, core.align.deform_part); it uses the maps only, no descriptor or truth.
-    """
-    X, Y = part.vertices / scale, reference.vertices[p2p]
-    rotation, translation = rigid_fit(X, Y)
-    aligned = X @ rotation.T + translation
-    phi, mass = part.spectrum.evecs[:, :TRUST_FIELD_K], part.spectrum.mass
-    return aligned + phi @ (phi.T @ (mass[:, None] * (Y - aligned)))
-
-
-def trusted_vertices(placed: np.ndarray, reference, p2p: np.ndarray, tol: float) -> np.ndarray:
-    """(N_part,) bool: the part's vertices whose pairwise image p2p the smooth deformation of :func:`placed_part`
-    (placed, (N_part, 3)) reproduces within ``tol`` mean edge lengths of the reference. Where it lands on the
-    image the map is near-exact, and the groupwise stages keep it."""
-    if tol <= 0:
-        return np.zeros(len(placed), dtype=bool)
-    V, F = reference.vertices, reference.faces
-    edge = float(np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2).mean())
-    return np.linalg.norm(placed - V[p2p], axis=1) <= tol * edge
 
 
 def _local_network(local, network) -> list[int]:
@@ -306,9 +251,8 @@ def _local_basis(members, local, with_roi, samples, settings: Settings) -> tuple
     samples of the harmonics' support added (the localized maps are pulled back there)."""
     psi, nus, rows, samples_roi = {}, {}, {}, list(samples)
     for i in with_roi:
-        ratio = members[i].ratio
-        psi[i], nus[i] = local[i].evecs / np.sqrt(ratio), local[i].evals / ratio
-        held = support(psi[i], members[i].spectrum.mass * ratio)
+        psi[i], nus[i] = local[i].evecs, local[i].evals
+        held = support(psi[i], members[i].spectrum.mass)
         extra = held[farthest_point_sampling(members[i].vertices[held], settings.roi_samples, seed=settings.seed)]
         samples_roi[i] = np.union1d(samples[i], extra)
         rows[i] = np.flatnonzero(np.isin(samples_roi[i], held))
@@ -324,5 +268,4 @@ def _samples(member, settings: Settings) -> np.ndarray:
     return np.arange(member.n) if sampling.samples is None else np.sort(sampling.samples)
 
 
-__all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "placed_part",
-           "schedule", "trusted_vertices"]
+__all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "schedule"]

@@ -495,12 +495,4 @@ def compose(maps, path: list[int], n_start: int) -> np.ndarray:
     return image
 
 
-def cclb_edges(refined, members, parts) -> list[tuple[int, int]]:
-    """The vertex-map edges the CCLB networks are built from (parts: per shape, may it be partial). Of a
-    partial pair only the part -> full map: a map from the full shape into a part is arbitrary where the part
-    has no counterpart, and the functional map it pulls back (part -> full) would tie the latent functions
-    there to noise."""
-    return [(i, j) for i, j in refined if not (parts[i] or parts[j]) or part_and_full(members, i, j)[0] == i]
-
-
 __all__ = ["EdgeMaps", "MATCH_ERRORS", "Member", "network_edges"]

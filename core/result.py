@@ -54,7 +54,8 @@ class CollectionResult:
     _cleans: list[CleanMesh]
     _paths: dict[tuple[int, int], list[int]] = field(default_factory=dict)
     _last_stage: str = "roi"
-    _trusted: list[np.ndarray | None] = field(default_factory=list)
+    # {stage: per position the part vertices keeping their pairwise image (core.synchronize), or None}
+    _trusted: dict = field(default_factory=dict)
     # per position: a partial scan's vertices placed onto the reference by its pairwise map (core.groupwise)
     _placed: list[np.ndarray | None] = field(default_factory=list)
     _landmarks: dict = field(default_factory=dict)  # {(i, j) positions: (rows on i, their images on j)}
@@ -94,9 +95,10 @@ class CollectionResult:
 
         At "groupwise" and "roi" each vertex maps to the point of j's triangles whose interpolated latent
         embedding is nearest to its own (Ezuz & Ben-Chen 2017, named in seed §6.4; core.pointmap); the answer
-        refines vertex_map(i, j, stage), whose image is a corner of the first candidate triangles. At "pairwise"
+        refines vertex_map(i, j, stage), whose image is a corner of the first candidate triangles. In a partial
+        collection that embedding is the scans' joint placement on the reference (core.synchronize). At "pairwise"
         between a partial scan and the reference the embedding is extrinsic: the scan placed onto the reference
-        by its pairwise map (the smooth deformation of core.groupwise.placed_part), each vertex mapping to the
+        by its pairwise map (the smooth deformation of core.synchronize.placed_part), each vertex mapping to the
         nearest point of the other's triangles around its vertex-map image. Elsewhere at "initial" and
         "pairwise", with no embedding to interpolate, the image is the matched vertex itself (weight 1 on that
         corner of one of its faces).
@@ -108,7 +110,7 @@ class CollectionResult:
         if stage in self._embeddings and a != b:
             emb = self._embeddings[stage]
             faces, bary = point_map_from_embeddings(emb[a], emb[b], clean_j.faces, p2p_ij=p2p)
-            _, kept, _ = self._latent_limits(a, b)
+            kept, _ = self._latent_limits(a, b, stage)
             if kept is not None:  # a kept pairwise image or a landmark's partner is that vertex itself
                 faces[kept], bary[kept] = corner_points(p2p[kept], clean_j.faces)
         elif stage == "pairwise" and (placed := self._placement(a, b)) is not None:
@@ -125,7 +127,7 @@ class CollectionResult:
             return maps[(i, j)]
         if stage in self._embeddings:
             emb = self._embeddings[stage]
-            maps[(i, j)] = latent_map(emb[i], emb[j], *self._latent_limits(i, j), self._search(j))
+            maps[(i, j)] = latent_map(emb[i], emb[j], *self._latent_limits(i, j, stage), self._search(j))
             return maps[(i, j)]
         if 0 not in (i, j):
             name_i, name_j = self.names[self._order[i]], self.names[self._order[j]]
@@ -145,20 +147,18 @@ class CollectionResult:
         """The search index of the shape at position i, or None (searched exhaustively)."""
         return self._searches[i] if i < len(self._searches) else None
 
-    def _latent_limits(self, i: int, j: int) -> tuple:
-        """latent_map's (covered, fixed rows, their images) for the positions i -> j: in a partial collection a
-        part's images of the reference are the reference vertices it covers, and its trusted vertices keep their
-        pairwise image (core.groupwise.trusted_vertices); landmarks keep their partners."""
-        covered = self._covered[i] if j == 0 else None
-        if covered is not None and not covered.any():
-            covered = None
-        trusted = self._trusted_rows(i) if covered is not None else None
+    def _latent_limits(self, i: int, j: int, stage: str) -> tuple:
+        """latent_map's (fixed rows, their images) for the positions i -> j at ``stage``: in a partial collection a
+        part's trusted vertices keep their pairwise image of the reference (core.synchronize.trusted_vertices);
+        landmarks keep their partners."""
+        kept = self._trusted.get(stage)
+        trusted = kept[i] if kept is not None and j == 0 else None
         rows = np.zeros(0, dtype=np.int64) if trusted is None else np.flatnonzero(trusted)
         images = self._clean_map(i, j, "pairwise")[rows] if len(rows) else rows
         if (i, j) in self._landmarks:
             lm_rows, lm_images = self._landmarks[(i, j)]
             rows, images = np.concatenate([rows, lm_rows]), np.concatenate([images, lm_images])
-        return covered, (rows if len(rows) else None), (images if len(rows) else None)
+        return (rows, images) if len(rows) else (None, None)
 
     def vertex_maps(self, requests, runner=None, progress=None):
         """Yield ((i, j, stage), vertex_map(i, j, stage)) for each (i, j, stage) of ``requests``, one at a time.
@@ -186,8 +186,8 @@ class CollectionResult:
             a, b = self._check_shape(i), self._check_shape(j)
             if stage in self._embeddings and a != b and (a, b) not in self._maps[stage]:
                 remote.append((i, j, stage))
-                tasks.append(Task(latent_map, (embedding(stage, a), embedding(stage, b), *self._latent_limits(a, b),
-                                               self._search(b)),
+                limits = self._latent_limits(a, b, stage)
+                tasks.append(Task(latent_map, (embedding(stage, a), embedding(stage, b), *limits, self._search(b)),
                                   f"map-{stage}-{i}-{j}", f"{stage} map {self.names[i]} -> {self.names[j]}"))
         handles = dict(zip(remote, runner.run(tasks, progress), strict=True))
         for i, j, stage in requests:
@@ -206,10 +206,6 @@ class CollectionResult:
                 reference = self._cleans[0].vertices
                 return (self._placed[a], reference) if part == a else (reference, self._placed[b])
         return None
-
-    def _trusted_rows(self, i: int) -> np.ndarray | None:
-        """(n_i,) bool: the vertices of part i (a position) whose pairwise image the groupwise stages keep."""
-        return self._trusted[i] if i < len(self._trusted) else None
 
     def _check_roi(self, i) -> int:
         p = self._check_shape(i)
@@ -233,15 +229,14 @@ class CollectionResult:
         return None if covered is None else covered[reference.from_user] & reference.represented
 
 
-def latent_map(emb_i: np.ndarray, emb_j: np.ndarray, covered: np.ndarray | None = None,
-               rows: np.ndarray | None = None, images: np.ndarray | None = None, search_j=None) -> np.ndarray:
+def latent_map(emb_i: np.ndarray, emb_j: np.ndarray, rows: np.ndarray | None = None, images: np.ndarray | None = None,
+               search_j=None) -> np.ndarray:
     """(n_i,) vertex map i -> j (clean meshes) from the latent embeddings emb_i (n_i, d), emb_j (n_j, d).
 
-    covered : optional (n_j,) bool, the only vertices of j that may be images; rows (r,) of i take the given
-    images (r,) instead of their latent ones (kept pairwise images, landmarks); search_j : j's search index
-    (core.recovery) or None.
+    rows (r,) of i take the given images (r,) instead of their latent ones (kept pairwise images, landmarks);
+    search_j : j's search index (core.recovery) or None.
     """
-    image = latent_p2p(emb_i, emb_j, search_j, covered)
+    image = latent_p2p(emb_i, emb_j, search_j)
     if rows is not None:
         image[rows] = images
     return image

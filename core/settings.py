@@ -107,12 +107,11 @@ class Settings:
       partial_k_init: its starting partial size (None: min(20, r / 2)).
       partial_part_eigs: eigenpairs computed on the part (must exceed the estimated rank).
       partial_trust_tol: in a partial collection, the groupwise and roi stages keep a part vertex's pairwise image
-        where a smooth deformation of the part (rigid motion + its first 20 eigenfunctions, fitted to the pairwise
-        images) lands within this many mean edge lengths of the reference of it (core.groupwise.trusted_vertices;
-        0 turns it off). Those stages also run their consistent refinement at the final size only in a partial
-        collection (the coarse sizes blur the near-exact extrinsic maps: demo partial collection, groupwise mean
-        error 0.0107 from k = 20, 0.0054 from k = K) and take a part's images among the reference vertices it
-        covers.
+        where the part's joint placement (core.synchronize) lands within this many mean edge lengths of the
+        reference of it (0 turns it off): near-exact pairwise maps stay exact. Elsewhere a part's images of the
+        reference are the reference vertices nearest to its placement. Half an edge: a placement that close to a
+        vertex is nearest to it anyway, unless the vertices are irregular; a whole edge kept every image of the
+        generated partial collection, whose pairwise maps are off by one ring on a quarter of its ROI vertices.
       partial_containment: in a partial collection two instances are matched directly only when at least
         this share (by area) of the smaller one's coverage of the reference lies in the other's: partial
         matching assumes the part lies inside the full shape, and a pair of scans cut differently breaks
@@ -159,11 +158,14 @@ class Settings:
         so 1 weighs a localized and a global function alike there; the paper's unweighted Eq. 7 is
         1 / sqrt(share)). With 10 localized against 90 global latent vectors, 4 lets the localized block
         lead on the ROI, as the paper's single pass at K 40 / M 30 did.
-      latent_beta_partial: latent_beta in a partial collection. There the localized block costs accuracy: a cut
-        ROI's localized harmonics do not correspond to the reference's (ROI error / sqrt(area), 1500 ROI samples:
-        PFARM SPRING0028 pairwise 0.0190, groupwise 0.0159, roi 0.0187 with 4, 0.0159 with 0.25 to 0; 13-2:
-        0.0383, 0.0385, roi 0.0389 with 4, 0.0385 with 0.25), so the roi stage leans on its ROI samples and keeps
-        the block weak.
+    Partial collections (core.synchronize: the groupwise and roi stages place every scan onto the reference at
+    once, a smooth deformation each, held together where the scans overlap)
+      sync_coupling: weight of the scans' agreement on their overlaps against their closest points on the
+        reference (0: each scan placed alone). PFARM, ROI error / sqrt(area), pairwise -> alone -> together with
+        1: 13-2 0.0383 -> 0.0384 -> 0.0188, SPRING0028 0.0190 -> 0.0166 -> 0.0169 (a scan that sees the chest
+        only at its cut slid along it: 0.083 -> 0.017).
+      sync_roi_weight: the roi stage weighs closest points and overlaps by 1 + this x the ROI carried to each scan,
+        so the smooth placement fits the ROI first (0: the roi stage equals the groupwise stage).
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """
@@ -215,7 +217,7 @@ class Settings:
     partial_k_init: int | None = None
     partial_part_eigs: int = 100
     partial_containment: float = 0.9
-    partial_trust_tol: float = 1.0
+    partial_trust_tol: float = 0.5
     roi_transfer: str = "pointwise"
     cclb_k: int = 0
     cclb_m: int = 0
@@ -233,7 +235,8 @@ class Settings:
     lmh_mass_target: float = 0.95
     cycle_weights: str = "adjacency"
     latent_beta: float = 4.0
-    latent_beta_partial: float = 0.25
+    sync_coupling: float = 1.0
+    sync_roi_weight: float = 4.0
     seed: int = 0
 
     def __post_init__(self):
@@ -321,7 +324,7 @@ class Settings:
         if not 0 < self.lmh_mass_target < 1:
             raise ValueError(f"Settings.lmh_mass_target must lie in (0, 1), got {self.lmh_mass_target}")
         for name in ("w_descr", "w_lap", "w_dcomm", "w_orient", "lmh_mu", "lmh_eta", "latent_beta",
-                     "latent_beta_partial", "zoomout_bijective_final"):
+                     "sync_coupling", "sync_roi_weight", "zoomout_bijective_final"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"Settings.{name} must be a finite weight >= 0, got {value}")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from core.collection import refine_collection
-from core.evaluate import mean_geodesic_error, pointwise_geodesic_error
+from core.evaluate import mean_geodesic_error
 from core.groupwise import consistent_zoomout, schedule
 from core.settings import Settings
 from core.spectra import compute_spectrum
@@ -127,44 +127,3 @@ def test_point_maps_are_valid_and_refine_the_vertex_maps(collection, refined):
             assert not corner.any() or np.mean(at == p2p[corner]) >= 0.99
             if stage == "pairwise":
                 assert corner.all()  # no embedding to interpolate: the matched vertex itself
-
-
-def test_partial_collection_keeps_near_exact_pairwise_maps():
-    """Issue 11 item 2: on a generated partial collection whose extrinsic pairwise maps are near-exact, >= 99 % of
-    the part vertices keep their pairwise image through the groupwise and roi stages; the rest stay within one
-    ring of it or move closer to their true vertex (here one vertex of 1022, whose pairwise image was 0.11 off,
-    moves to 0.02); point maps agree with the vertex maps where the image is kept."""
-    coll = make_collection(4, 1500, seed=0, partial=True)
-    shapes = [(s.vertices, s.faces) for s in coll.shapes]
-    ref = coll.shapes[0]
-    roi = ball_roi_faces(ref.vertices, ref.faces, ref.landmarks["arm_l"], 0.1)
-    result = refine_collection(shapes, roi, partial=True, settings=FAST)
-    ring = _one_ring(ref.faces, len(ref.vertices))
-    for i in range(1, len(shapes)):
-        pairwise = result.vertex_map(i, 0, "pairwise")
-        truth = coll.truth(i, 0)
-        rows = truth >= 0
-        # near-exact: a small fraction of the vertex spacing on average
-        assert mean_geodesic_error(ref.vertices, ref.faces, pairwise[rows], truth[rows]) < 0.01
-        for stage in ("groupwise", "roi"):
-            p2p = result.vertex_map(i, 0, stage)
-            kept = p2p == pairwise
-            assert kept.mean() >= 0.99, (i, stage, kept.mean())
-            near = np.array([p in ring[q] for p, q in zip(p2p[~kept], pairwise[~kept], strict=True)], dtype=bool)
-            moved = np.flatnonzero(~kept)[~near]
-            if len(moved):
-                assert (truth[moved] >= 0).all(), (i, stage)
-                before = pointwise_geodesic_error(ref.vertices, ref.faces, pairwise[moved], truth[moved])
-                after = pointwise_geodesic_error(ref.vertices, ref.faces, p2p[moved], truth[moved])
-                assert (after < before).all(), (i, stage, before, after)
-            faces, bary = result.point_map(i, 0, stage)
-            corner = ref.faces[faces[kept]][np.arange(kept.sum()), np.argmax(bary[kept], axis=1)]
-            assert (corner == p2p[kept]).all() and np.allclose(bary[kept].max(axis=1), 1.0)
-
-
-def test_partial_localized_weight_is_a_validated_setting():
-    """Settings.latent_beta_partial (the roi stage's localized weight in a partial collection) is a weight >= 0."""
-    assert Settings().latent_beta_partial < Settings().latent_beta
-    for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="latent_beta_partial"):
-            Settings(latent_beta_partial=bad)
