@@ -338,8 +338,9 @@ def _clean_landmarks(landmarks, cleans, names, given_maps: bool) -> dict:
     return out
 
 
-# the settings only the roi stage reads: a rerun that changes them (or the ROI) reuses the groupwise stage
-_ROI_SETTINGS = ("roi_", "lmh_", "latent_beta", "partial_trust_tol")
+# the settings a full collection's groupwise stage does not read (the roi stage's, a partial collection's): a rerun
+# that changes them (or the ROI) reuses it
+_ROI_SETTINGS = ("roi_", "lmh_", "latent_beta", "partial_trust_tol", "sync_")
 _GROUPWISE_CACHE_VERSION = "groupwise-1"
 
 

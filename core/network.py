@@ -248,7 +248,7 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
 
 
 # the settings read after the pairwise stage: changing them keeps a cached edge valid
-_LATER_SETTINGS = ("cclb_", "lmh_", "roi_", "latent_", "cycle_weights", "partial_trust_tol")
+_LATER_SETTINGS = ("cclb_", "lmh_", "roi_", "latent_", "cycle_weights", "partial_trust_tol", "sync_")
 _EDGE_CACHE_VERSION = "pairwise-edge-2"  # 2: the pair's diagnostics are kept
 
 

@@ -161,11 +161,15 @@ class Settings:
     Partial collections (core.synchronize: the groupwise and roi stages place every scan onto the reference at
     once, a smooth deformation each, held together where the scans overlap)
       sync_coupling: weight of the scans' agreement on their overlaps against their closest points on the
-        reference (0: each scan placed alone). PFARM, ROI error / sqrt(area), pairwise -> alone -> together with
-        1: 13-2 0.0383 -> 0.0384 -> 0.0188, SPRING0028 0.0190 -> 0.0166 -> 0.0169 (a scan that sees the chest
-        only at its cut slid along it: 0.083 -> 0.017).
-      sync_roi_weight: the roi stage weighs closest points and overlaps by 1 + this x the ROI carried to each scan,
-        so the smooth placement fits the ROI first (0: the roi stage equals the groupwise stage).
+        reference (0: each scan placed alone). ROI error / sqrt(area), pairwise -> placed alone -> together with
+        1: PFARM 13-2 0.0383 -> 0.0381 -> 0.0175, SPRING0028 0.0190 -> 0.0161 -> 0.0167, the generated partial
+        collection 0.0050 -> 0.0042 -> 0.0039 (a scan that sees the chest only at its cut had slid along it:
+        0.083 -> 0.016).
+      sync_roi_weight: the roi stage weighs each scan's closest points and overlaps by 1 + this x the ROI carried
+        to it, normalised to mean 1 over the scan, so that its smooth placement fits the ROI first and its balance
+        with the other scans stays the groupwise stage's (0: the roi stage equals the groupwise stage). ROI error,
+        groupwise -> roi with 4: 13-2 0.01747 -> 0.01743, SPRING0028 0.01669 -> 0.01594, generated 0.00389 ->
+        0.00382 (2: 0.01747, 0.01613, 0.00381; 8: 0.01752, 0.01579, 0.00379).
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """

@@ -13,8 +13,8 @@ its placement slide along the surface, is held where the scans that see it whole
 then reads this common embedding: part i -> reference is the nearest covered reference vertex of P_i, part ->
 part the nearest placed vertex; a part vertex whose pairwise image its placement lands on (within
 Settings.partial_trust_tol edges) keeps that image, so near-exact pairwise maps stay exact. The roi stage weighs
-data and overlaps by 1 + Settings.sync_roi_weight * u_i on the ROI carried to each part (u_i): the placement
-spends its smooth degrees of freedom, and the scans' agreement, on the ROI first.
+data and overlaps by 1 + Settings.sync_roi_weight * u_i on the ROI carried to each part (u_i), normalised to mean
+1 over the part: the placement spends its smooth degrees of freedom on the ROI first.
 
 Why not the latent recovery of core.groupwise for parts: a part's Neumann eigenbasis does not resolve the
 reference's functions near its cut, and on the PFARM subjects the consistent refinement only reproduced the
@@ -148,7 +148,8 @@ def joint_placement(shapes: list[Placed], starts: list[np.ndarray], reference_ve
             H[blocks[a], blocks[a]] += s.basis.T @ (w[:, None] * s.basis)
             g[blocks[a]] += s.basis.T @ (w[:, None] * (target - s.aligned))
         for (a, b), (rows_a, rows_b) in overlaps.items():
-            w = coupling * shapes[a].mass[rows_a] * factor[a][rows_a]
+            # both scans' weights: the pair's order is arbitrary
+            w = coupling * shapes[a].mass[rows_a] * 0.5 * (factor[a][rows_a] + factor[b][rows_b])
             phi_a, phi_b = shapes[a].basis[rows_a], shapes[b].basis[rows_b]
             gap = shapes[b].aligned[rows_b] - shapes[a].aligned[rows_a]
             H[blocks[a], blocks[a]] += phi_a.T @ (w[:, None] * phi_a)
@@ -207,7 +208,10 @@ def synchronized_stages(members, refined, parts, scales: dict, settings, last_st
     for n_stage, stage in enumerate(stages):
         weights = None
         if stage == "roi":
-            weights = [1.0 + settings.sync_roi_weight * roi_functions[i] for i in held]
+            # a focus within each scan: normalised to mean 1 over its area, so that the balance between a scan's
+            # closest points and its agreement with the others stays the groupwise stage's
+            weights = [w / float(members[i].spectrum.mass @ w) for i in held
+                       for w in [1.0 + settings.sync_roi_weight * roi_functions[i]]]
         placements = joint_placement(
             shapes, starts, V0, normals_0, overlaps, coupling=settings.sync_coupling, weights=weights,
             progress=None if report is None else
