@@ -129,8 +129,8 @@ def refine_and_transfer(
     its mesh against the reference's (core.partial.detect_partial: the boundary a cut adds); True or False for
     every target; one value per target, in order; or {target name: value}, the others detected. A value is True,
     False, or None / "detect". The report and each run record say each target's kind and whether it was detected;
-    a target set to False that looks partial gets a warning. With OutputOptions.stage "auto" each target's outputs
-    follow the stage of its own kind (pairwise maps for a partial scan, the ROI stage for a full shape).
+    a target set to False that looks partial gets a warning. With OutputOptions.stage "auto" every target's outputs
+    follow the ROI stage.
     Each target's landmark pairs (landmark_pairs) steer its match, full or partial, and its run record lists those
     used; a pair whose vertex no longer exists is skipped with a warning naming the object.
     progress(fraction, message) may raise core.Cancelled to stop (nothing is written, the exception propagates)."""

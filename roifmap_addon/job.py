@@ -72,8 +72,8 @@ class Job:
                 for i, name in enumerate(self.names) if name in self.landmarks}
 
     def stage(self, i: int) -> str:
-        """The stage whose maps the outputs of shape i follow (OutputOptions.resolved_stage of its own kind)."""
-        return self.outputs.resolved_stage(self.partial[i])
+        """The stage whose maps the outputs of shape i follow (the same for every shape: OutputOptions)."""
+        return self.outputs.resolved_stage()
 
     @property
     def stages(self) -> list[str]:

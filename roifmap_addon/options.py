@@ -34,11 +34,9 @@ class OutputOptions:
     write_reference : write the same outputs on the reference (identity map), so all shapes compare side by side
     extra_rois  : the names of the reference's ROIs after the first (prepare fills it from the reference's list):
                   each writes '<roi_group>.<name>' and '<roi_weight>.<name>' (roi_outputs), from its own refinement
-    stage       : whose vertex maps the outputs follow: "auto" (default, per target: "roi" for a full shape,
-                  "pairwise" for a partial scan, so one run mixes both), "roi" (the paper's method), "groupwise" or
-                  "pairwise". On partial scans the
-                  groupwise stages keep the near-exact extrinsic pairwise maps but do not yet improve on them
-                  (README, issue 11 notes), hence the automatic choice.
+    stage       : whose vertex maps the outputs follow: "auto" (default: "roi", the most accurate on the ROI for
+                  full shapes and partial scans alike), "roi", "groupwise" or "pairwise". Each target's run record
+                  keeps the stage used.
     """
 
     roi_group: str = "roifmap_roi"
@@ -55,11 +53,9 @@ class OutputOptions:
     stage: str = "auto"
     extra_rois: tuple[str, ...] = ()
 
-    def resolved_stage(self, partial: bool) -> str:
-        """The stage the outputs of one target follow, a partial scan or a full shape."""
-        if self.stage == "auto":
-            return "pairwise" if partial else "roi"
-        return self.stage
+    def resolved_stage(self) -> str:
+        """The stage the outputs follow."""
+        return "roi" if self.stage == "auto" else self.stage
 
     def roi_outputs(self, name: str) -> tuple[str, str]:
         """(vertex group, weight attribute) that a ROI after the first, named `name`, writes."""

@@ -205,7 +205,7 @@ class ROIFMAP_PG_scene(bpy.types.PropertyGroup):
     out_stage: EnumProperty(
         name="Maps from",
         items=(
-            ("auto", "Auto", "ROI stage for full shapes, pairwise maps for partial scans (the more accurate there)"),
+            ("auto", "Auto", "The ROI stage, the most accurate on the ROI for full shapes and partial scans"),
             ("roi", "ROI (groupwise + local)", "The paper's method: most accurate on the ROI of full shapes"),
             ("groupwise", "Groupwise", "Consistent latent basis of the global harmonics only"),
             ("pairwise", "Pairwise", "Each scan matched to the reference alone"),

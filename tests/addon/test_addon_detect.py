@@ -137,16 +137,16 @@ def test_each_targets_kind_is_detected_recorded_and_shown(default_run):
         record = default_run[name]["record"]
         assert record["partial"] is partial, (name, record.get("partial_detection"))
         assert record["partial_source"] == "detected"
-        assert record["stage_used"] == ("pairwise" if partial else "roi")  # "auto" per target
+        assert record["stage_used"] == "roi"  # "auto": the roi stage for either kind
         assert default_run[name]["match_follows_stage"]
         assert report[name].partial is partial and report[name].partial_source == "detected"
         assert "partial" in default_run[name]["props"]  # the target list shows the setting, to override it
         assert f"Detect ({'partial' if partial else 'full'})" in default_run[name]["labels"]
         assert report[name].status == "written"
     assert default_run["report"].ok
-    # each target's point map is exported under its own stage
-    assert {"pointface_pairwise_1_0", "pointface_pairwise_2_0", "pointface_roi_3_0"} <= default_run["exported"]
-    assert not {"pointface_roi_1_0", "pointface_pairwise_3_0"} & default_run["exported"]
+    # each target's point map is exported under the stage its outputs follow
+    assert {"pointface_roi_1_0", "pointface_roi_2_0", "pointface_roi_3_0"} <= default_run["exported"]
+    assert not {"pointface_pairwise_1_0", "pointface_pairwise_3_0"} & default_run["exported"]
 
 
 def _small_scene(bpy, api):
@@ -189,7 +189,7 @@ def test_the_kind_is_detected_in_any_unit_and_at_any_resolution(bpy, api):
     assert max(ratios) - min(ratios) < 1e-3 * ratios[0]  # scale-free
 
 
-def test_the_worker_process_follows_each_targets_kind(bpy, api):
+def test_the_worker_process_records_each_targets_kind(bpy, api):
     ref, half, full = _small_scene(bpy, api)
     job = api.prepare(ref, [half, full], settings=SMALL)
     run = api.WorkerRun(job)
@@ -202,10 +202,10 @@ def test_the_worker_process_follows_each_targets_kind(bpy, api):
     finally:
         run.close()
     assert report.ok
-    for obj, stage in ((half, "pairwise"), (full, "roi")):
+    for obj, partial in ((half, True), (full, False)):
         record = json.loads(obj["roifmap_run"])
-        assert (record["stage_used"], record["point_stage"]) == (stage, stage)
-        assert record["partial"] is (stage == "pairwise")
+        assert (record["stage_used"], record["point_stage"]) == ("roi", "roi")  # "auto", either kind
+        assert record["partial"] is partial
     assert report.targets[1].confidence is not None and report.targets[2].confidence is None  # partial only
 
 

@@ -285,9 +285,9 @@ def test_partial_scans_get_zero_confidence_where_the_reference_has_no_counterpar
     arrays = api.last_result().arrays
     for i, obj in enumerate(objs[1:], start=1):
         record = json.loads(obj["roifmap_run"])
-        assert record["partial"] is True and record["stage_used"] == "pairwise"  # "auto" on partial scans
+        assert record["partial"] is True and record["stage_used"] == "roi"  # "auto" on partial scans too
         match = point_attribute(obj, "roifmap_match")
-        np.testing.assert_array_equal(match, api.last_result().vertex_map(i, 0, "pairwise"))
+        np.testing.assert_array_equal(match, api.last_result().vertex_map(i, 0, "roi"))
         confidence = point_attribute(obj, "roifmap_confidence")
         covered = arrays[f"covered_{i}"]
         assert covered.shape == (len(ref.vertices),) and not covered.all()  # the scans were cut
