@@ -210,6 +210,8 @@ def refine_collection(
                                      roi_functions if last_stage == "roi" else None,
                                      lambda f, m: report(0.9 + 0.1 * f, m))
         embeddings, trusted = synced.embeddings, synced.trusted
+        if sum(placed_scans) > 1 and not synced.overlaps:
+            warnings.append("no two scans overlap: the groupwise stages place each scan onto the reference alone")
         synchronization = {"overlaps": [{"shapes": [order[a], order[b]], "vertices": count}
                                         for a, b, count in synced.overlaps],
                            "kept": {stage: {names_in[i]: float(keep.mean()) for i, keep in enumerate(kept)

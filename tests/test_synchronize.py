@@ -61,6 +61,21 @@ def test_exact_maps_of_cut_out_scans_stay_exact(cut_scans):
             assert all(p in ring[q] for p, q in zip(p2p[~same], pairwise[~same], strict=True)), (i, stage)
 
 
+def test_scans_that_do_not_overlap_are_placed_alone_and_reported(cut_scans):
+    ref, _ = cut_scans
+    V, F = ref.vertices, ref.faces
+    x = V[:, 0]
+    left = cut_by_plane(V, F, np.array([1.0, 0.0, 0.0]), float(x.min() + 0.3 * np.ptp(x)))
+    right = cut_by_plane(V, F, np.array([-1.0, 0.0, 0.0]), float(-(x.max() - 0.3 * np.ptp(x))))
+    shapes = [(V, F), left[:2], right[:2]]
+    roi = ball_roi_faces(V, F, ref.landmarks["head"], 0.1)
+    result = refine_collection(shapes, roi, partial=True, settings=FAST)
+    assert any("no two scans overlap" in w for w in result.diagnostics["warnings"])
+    assert result.diagnostics["synchronization"]["overlaps"] == []
+    for i, (_, _, kept_ids) in enumerate((left, right), start=1):
+        assert np.mean(result.vertex_map(i, 0, "roi") == kept_ids) >= 0.99
+
+
 def _member(name, vertices, faces):
     return Member(name, vertices, faces, inspect_mesh(vertices, faces, name), compute_spectrum(vertices, faces, 40),
                   1.0)
