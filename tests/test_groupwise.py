@@ -7,6 +7,7 @@ close to the true surface point as the vertex maps they refine.
 
 import numpy as np
 import pytest
+from mesh_helpers import one_ring
 
 from core.collection import refine_collection
 from core.evaluate import mean_geodesic_error
@@ -27,15 +28,6 @@ def collection():
 @pytest.fixture(scope="module")
 def spectra(collection):
     return [compute_spectrum(s.vertices, s.faces, 40) for s in collection.shapes]
-
-
-def _one_ring(faces: np.ndarray, n: int) -> list[set]:
-    ring = [set() for _ in range(n)]
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        for u, v in zip(faces[:, a], faces[:, b], strict=True):
-            ring[u].add(v)
-            ring[v].add(u)
-    return ring
 
 
 def test_schedule_ends_at_the_final_size():
@@ -59,7 +51,7 @@ def test_exact_maps_stay_put(collection, spectra):
     for (i, j), p2p in out.maps.items():
         truth = maps[(i, j)]
         kept = p2p == truth
-        ring = _one_ring(collection.shapes[j].faces, len(collection.shapes[j].vertices))
+        ring = one_ring(collection.shapes[j].faces, len(collection.shapes[j].vertices))
         near = np.array([p in ring[t] for p, t in zip(p2p[~kept], truth[~kept], strict=True)], dtype=bool)
         within = (kept.sum() + near.sum()) / len(kept)
         assert within >= 0.93 and kept.mean() >= 0.75, ((i, j), kept.mean(), within)
@@ -94,8 +86,10 @@ def refined(collection):
     return refine_collection(shapes, roi, settings=FAST)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11, open: on this collection the pairwise maps are near-exact on the "
-                   "ROI (0.0028) and the consistent refinement does not keep vertex-exact matches")
+@pytest.mark.xfail(strict=True, reason="a full generated collection whose ZoomOut maps are near-exact (a tenth of "
+                   "an edge off on the ROI): the latent recovery of the roi stage does not keep vertex-exact matches "
+                   "(default settings, 4 x 1200 vertices: ROI 0.0035 pairwise, 0.0050 roi); the partial collections' "
+                   "stage keeps them (tests/test_synchronize.py)")
 def test_roi_stage_beats_the_pairwise_maps_on_the_roi(collection, refined):
     ref = collection.shapes[0]
     roi_0 = refined.roi_mask(0)

@@ -5,6 +5,7 @@ stage beats the pairwise maps on the ROI."""
 
 import numpy as np
 import pytest
+from mesh_helpers import one_ring
 from scipy.spatial.transform import Rotation
 
 from core import Settings, refine_collection
@@ -16,15 +17,6 @@ from core.synchronize import synchronized_stages
 from core.synthetic import ball_roi_faces, cut_by_plane, make_collection, make_shape
 
 FAST = Settings(fit_k=30, zoomout_k_final=40, lmh_k=10, lmh_m=6)
-
-
-def _one_ring(faces: np.ndarray, n: int) -> list[set]:
-    ring = [set() for _ in range(n)]
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        for u, v in zip(faces[:, a], faces[:, b], strict=True):
-            ring[u].add(v)
-            ring[v].add(u)
-    return ring
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +42,7 @@ def test_exact_maps_of_cut_out_scans_stay_exact(cut_scans):
     shapes = [(ref.vertices, ref.faces)] + [(Vc, Fc) for Vc, Fc, _ in scans]
     roi = ball_roi_faces(ref.vertices, ref.faces, ref.landmarks["head"], 0.1)
     result = refine_collection(shapes, roi, partial=True, settings=FAST)
-    ring = _one_ring(ref.faces, len(ref.vertices))
+    ring = one_ring(ref.faces, len(ref.vertices))
     for i, (_, _, kept_ids) in enumerate(scans, start=1):
         pairwise = result.vertex_map(i, 0, "pairwise")
         assert np.mean(pairwise == kept_ids) >= 0.99, i
@@ -117,7 +109,7 @@ def test_generated_partial_collection_moves_images_by_one_ring_and_the_roi_stage
     ref = coll.shapes[0]
     roi = ball_roi_faces(ref.vertices, ref.faces, ref.landmarks["arm_l"], 0.1)
     result = refine_collection(shapes, roi, partial=True, settings=FAST)
-    ring = _one_ring(ref.faces, len(ref.vertices))
+    ring = one_ring(ref.faces, len(ref.vertices))
     roi_0 = result.roi_mask(0)
     errors = {stage: [] for stage in ("pairwise", "groupwise", "roi")}
     for i in range(1, len(shapes)):
