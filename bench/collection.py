@@ -556,19 +556,20 @@ def run_collection(col, method, every, with_pyfm_pairwise):
     return record
 
 
-def partial_targets(mean):
-    """Issue 11's targets for a partial collection (/ sqrt(area)): the roi stage's ROI error <= 0.85 x the
-    pairwise stage's (<= the pairwise stage's where that is below 0.005), < the groupwise stage's and < the
-    pairwise maps' with the same extrinsic polish (each scan placed alone); the roi and groupwise all-vertex errors
-    <= the pairwise stage's."""
-    r, g, p, a = (mean[s] for s in ("roi", "groupwise", "pairwise", "placed_alone"))
+def truth_targets(mean):
+    """Issue 11's targets for a collection with truth (/ sqrt(area)): the roi stage's ROI error <= 0.85 x the
+    pairwise stage's (<= the pairwise stage's where that is below 0.005), < the groupwise stage's and, on a partial
+    collection, < the pairwise maps' with the same extrinsic polish (each scan placed alone); the roi and groupwise
+    all-vertex errors <= the pairwise stage's."""
+    r, g, p = (mean[s] for s in ("roi", "groupwise", "pairwise"))
+    a = mean.get("placed_alone")
     if p["area_roi"] is None:  # no instance has ROI truth rows
         roi_bound, roi_vs_pairwise, roi_vs_groupwise, roi_vs_alone = None, False, False, False
     else:
         roi_bound = p["area_roi"] * (1.0 if p["area_roi"] < PARTIAL_ROI_FLOOR else PARTIAL_ROI_RATIO)
         roi_vs_pairwise = bool(r["area_roi"] <= roi_bound)
         roi_vs_groupwise = bool(r["area_roi"] < g["area_roi"])
-        roi_vs_alone = bool(r["area_roi"] < a["area_roi"])
+        roi_vs_alone = None if a is None else bool(r["area_roi"] < a["area_roi"])
     return {
         "roi_within_pairwise_bound_on_roi": roi_vs_pairwise,
         "roi_pairwise_bound": roi_bound,
@@ -583,12 +584,12 @@ def targets(col, record):
     """The bench's pass/fail targets for one collection."""
     mean = record["mean"]
     if col.partial:
-        return partial_targets(mean)
+        return truth_targets(mean)
     if col.has_truth:
         slack, offset = ALL_VERTEX_SLACK
         bound = slack * mean["groupwise"]["area_all"] + offset
         return {
-            "roi_below_groupwise_on_roi": bool(mean["roi"]["area_roi"] < mean["groupwise"]["area_roi"]),
+            **truth_targets(mean),
             "roi_below_pairwise_on_roi": bool(mean["roi"]["area_roi"] < mean["pairwise"]["area_roi"]),
             "roi_all_within_groupwise_slack": bool(mean["roi"]["area_all"] <= bound),
             "roi_all_bound": bound,
@@ -689,7 +690,7 @@ def print_record(key, record):
             print(f"  not refined: {name}: {reason}")
     tg = record["targets"]
     print()
-    if record.get("partial"):
+    if "roi_pairwise_bound" in tg:
         r, g, p = (mean[s] for s in ("roi", "groupwise", "pairwise"))
         bound = tg["roi_pairwise_bound"]
         rule = ("pairwise (below 0.005)" if p["area_roi"] is not None and p["area_roi"] < PARTIAL_ROI_FLOOR
@@ -698,8 +699,9 @@ def print_record(key, record):
               f"{verdict[tg['roi_within_pairwise_bound_on_roi']]}")
         print(f"target {key}: roi ROI error {num(r['area_roi'], 0, 5)} < groupwise {num(g['area_roi'], 0, 5)} : "
               f"{verdict[tg['roi_below_groupwise_on_roi']]}")
-        print(f"target {key}: roi ROI error {num(r['area_roi'], 0, 5)} < pairwise + placed alone "
-              f"{num(mean['placed_alone']['area_roi'], 0, 5)} : {verdict[tg['roi_below_placed_alone_on_roi']]}")
+        if tg["roi_below_placed_alone_on_roi"] is not None:
+            print(f"target {key}: roi ROI error {num(r['area_roi'], 0, 5)} < pairwise + placed alone "
+                  f"{num(mean['placed_alone']['area_roi'], 0, 5)} : {verdict[tg['roi_below_placed_alone_on_roi']]}")
         print(f"target {key}: roi all-vertex error {r['area_all']:.4f} <= pairwise {p['area_all']:.4f} : "
               f"{verdict[tg['roi_all_within_pairwise']]}")
         print(f"target {key}: groupwise all-vertex error {g['area_all']:.4f} <= pairwise {p['area_all']:.4f} : "
@@ -715,10 +717,8 @@ def print_record(key, record):
         print(f"target {key}: time without spectra on both sides = {tg['time_ratio_without_spectra']:.3f} <= "
               f"{TIME_RATIO_TARGET:.3f} : {verdict[tg['time_pass_without_spectra']]}")
         print(f"  (for reference: all stages, roi maps included, / pyFM = {tg['time_ratio_all_stages']:.3f})")
-    else:
-        r, g, p = (mean[s] for s in ("roi", "groupwise", "pairwise"))
-        print(f"target {key}: roi ROI error {r['area_roi']:.4f} < groupwise {g['area_roi']:.4f} : "
-              f"{verdict[tg['roi_below_groupwise_on_roi']]}")
+    if "roi_all_bound" in tg:
+        r, p = mean["roi"], mean["pairwise"]
         print(f"target {key}: roi ROI error {r['area_roi']:.4f} < pairwise {p['area_roi']:.4f} : "
               f"{verdict[tg['roi_below_pairwise_on_roi']]}")
         print(f"target {key}: roi all-vertex error {r['area_all']:.4f} <= 1.05 x groupwise + 0.002 = "
