@@ -82,12 +82,28 @@ def trusted_vertices(placed: np.ndarray, reference, p2p: np.ndarray, tol: float)
 
 
 def prepare_placement(part, reference, p2p: np.ndarray, scale: float, k: int) -> Placed:
-    """The rigid part of part's placement onto its pairwise images p2p (reference vertex ids) and its first k
-    eigenfunctions as displacement basis (part: a core.network.Member; scale: part units per reference unit)."""
-    X = part.vertices / scale
-    rotation, translation = rigid_fit(X, reference.vertices[p2p])
-    return Placed(X @ rotation.T + translation, part.spectrum.evecs[:, :k], part.spectrum.mass,
-                  vertex_normals(part.vertices, part.faces) @ rotation.T, X, mean_edge(X, part.faces))
+    """The rigid part of part's placement onto its pairwise images p2p (reference vertex ids: the rotation, or the
+    reflection for a mirrored scan) and its first k eigenfunctions as displacement basis (part: a core.network.Member;
+    scale: part units per reference unit)."""
+    X, Y = part.vertices / scale, reference.vertices[p2p]
+    rotation, translation = orthogonal_fit(X, Y)
+    normals = vertex_normals(part.vertices, part.faces) @ rotation.T
+    # faces wound the other way (a mirrored scan whose winding was kept or turned round with it, a mesh inside out)
+    # give normals facing in: the closest points compare them with the reference's at the images
+    if np.median(np.einsum("ij,ij->i", normals, vertex_normals(reference.vertices, reference.faces)[p2p])) < 0:
+        normals = -normals
+    return Placed(X @ rotation.T + translation, part.spectrum.evecs[:, :k], part.spectrum.mass, normals, X,
+                  mean_edge(X, part.faces))
+
+
+def orthogonal_fit(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Q (3, 3) orthogonal, t (3,)): the rotation or the reflection, whichever carries X (n, 3) nearer to Y (n, 3)
+    in least squares. A scan matched as the mirror image of the reference (core.partial_landmarks) has an
+    orientation-reversing map, which no rotation follows."""
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    reflected, shift = rigid_fit(X @ mirror, Y)
+    fits = (rigid_fit(X, Y), (reflected @ mirror, shift))
+    return min(fits, key=lambda fit: float(((X @ fit[0].T + fit[1] - Y) ** 2).sum()))
 
 
 def _fit(placed: Placed, targets: np.ndarray) -> np.ndarray:
@@ -226,5 +242,5 @@ def synchronized_stages(members, refined, parts, scales: dict, settings, last_st
     return Synchronized(embeddings, trusted, [(held[a], held[b], len(rows)) for (a, b), (rows, _) in overlaps.items()])
 
 
-__all__ = ["Placed", "Synchronized", "joint_placement", "overlap_matches", "placed_part", "prepare_placement",
-           "synchronized_stages", "trusted_vertices"]
+__all__ = ["Placed", "Synchronized", "joint_placement", "orthogonal_fit", "overlap_matches", "placed_part",
+           "prepare_placement", "synchronized_stages", "trusted_vertices"]

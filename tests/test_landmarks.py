@@ -111,6 +111,10 @@ def test_two_landmark_pairs_match_a_mirrored_partial_scan_at_every_stage(mirrore
         assert plain_error > 0.2, stage
         assert _scan_error(result, shapes, truths, 0, stage) < 0.15 * plain_error, stage
         assert _scan_error(result, shapes, truths, 1, stage) < 0.15 * _scan_error(plain, shapes, truths, 1, stage)
+    # the groupwise stages place the mirrored scan by a reflection and keep or improve its pairwise map
+    # (measured 0.0184 pairwise, 0.0144 groupwise, 0.0140 roi; a rotation only placed it at 0.031)
+    for stage in ("groupwise", "roi"):
+        assert _scan_error(result, shapes, truths, 0, stage) <= _scan_error(result, shapes, truths, 0, "pairwise")
     for stage in STAGES:
         assert _within_one_ring(result.vertex_map(2, 0, stage)[ids_2], ids_0, shapes[0][1]), stage
         assert _within_one_ring(result.vertex_map(0, 2, stage)[ids_0], ids_2, shapes[2][1]), stage

@@ -13,7 +13,7 @@ from core.evaluate import mean_geodesic_error
 from core.mesh import inspect_mesh
 from core.network import Member
 from core.spectra import compute_spectrum
-from core.synchronize import synchronized_stages
+from core.synchronize import orthogonal_fit, synchronized_stages
 from core.synthetic import ball_roi_faces, cut_by_plane, make_collection, make_shape
 
 FAST = Settings(fit_k=30, zoomout_k_final=40, lmh_k=10, lmh_m=6)
@@ -130,6 +130,16 @@ def test_generated_partial_collection_moves_images_by_one_ring_and_the_roi_stage
     for stage in ("groupwise", "roi"):
         assert mean[stage][0] <= mean["pairwise"][0], mean
     assert mean["roi"][1] < mean["pairwise"][1], mean
+
+
+def test_orthogonal_fit_takes_the_reflection_a_mirrored_point_set_needs():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(200, 3))
+    rotation = Rotation.from_rotvec([0.4, -0.3, 0.8]).as_matrix()
+    for Q in (rotation, rotation @ np.diag([1.0, -1.0, 1.0])):
+        fitted, shift = orthogonal_fit(X, X @ Q.T + [1.0, 2.0, 3.0])
+        np.testing.assert_allclose(fitted, Q, atol=1e-9)
+        np.testing.assert_allclose(shift, [1.0, 2.0, 3.0], atol=1e-9)
 
 
 def test_partial_stage_weights_are_validated_settings():
