@@ -37,6 +37,7 @@ SYNC_ITERATIONS = 10  # closest-point / joint least-squares rounds
 OVERLAP_REACH = 3.0  # placements within this many reference edge lengths meet (where an overlap is looked for)
 OVERLAP_TOL = 0.5  # an overlap match lies within this many mean edge lengths of the other part after the ICP
 MIN_OVERLAP = 30  # fewer matched vertices than this: no overlap term for that pair
+OVERLAP_ICP_POINTS = 2000  # vertices of the overlap the rigid ICP between two scans runs on, at most
 TRIM = 2.5  # closest points farther than TRIM x their median are dropped (a part only overlaps where it has one)
 MIN_COS = 0.3  # and those whose normals disagree
 
@@ -127,8 +128,10 @@ def overlap_matches(start_a: np.ndarray, start_b: np.ndarray, a: Placed, b: Plac
     if len(near) < MIN_OVERLAP:
         return None
     tree_b = cKDTree(b.vertices)
-    rotation, translation = rigid_fit(a.vertices[near], b.vertices[near_b[near]])
-    rotation, translation = icp_rigid(a.vertices[near], tree_b, b.vertices, rotation, translation)
+    # a rigid motion needs few points: the ICP's cost stays bounded on scans of 200k vertices
+    icp = near[np.linspace(0, len(near) - 1, min(len(near), OVERLAP_ICP_POINTS)).astype(np.int64)]
+    rotation, translation = rigid_fit(a.vertices[icp], b.vertices[near_b[icp]])
+    rotation, translation = icp_rigid(a.vertices[icp], tree_b, b.vertices, rotation, translation)
     # every vertex of a, not only where the placements meet: where one of them slid, they do not
     dist, match = tree_b.query(a.vertices @ rotation.T + translation, workers=-1)
     rows = np.flatnonzero(dist <= OVERLAP_TOL * b.edge)
