@@ -3,7 +3,8 @@
 ``refine_collection`` reads as the chain, one stage module each: spectra (core.pairwise.prepare_shape) ->
 pairwise maps on the network of paper Fig. 2 or on the user's initial maps (core.network) -> ROI transfer
 and localized harmonics (core.roi) -> the groupwise and roi stages, a multiscale consistent refinement of
-the network (core.groupwise) -> a CollectionResult whose vertex maps come from the latent embeddings when
+the network (core.groupwise; a partial collection's: the scans placed onto the reference together,
+core.synchronize) -> a CollectionResult whose vertex maps come from the latent embeddings when
 asked for (core.result). Every vertex map follows the API's rule: ``(i, j)`` is from shape i to shape j and
 ``vertex_map(i, j)[q]`` is the vertex of shape j matched to vertex q of shape i.
 """
@@ -69,8 +70,9 @@ def refine_collection(
       and its keys define the network (a connected graph containing the reference).
     progress : optional callable(fraction in [0, 1], message); raising Cancelled inside it stops the run.
     names : optional list of shape names for messages (default "shape 0 (reference)", "shape 1", ...).
-    last_stage : "roi" (everything), "groupwise" (stop after the global CCLB: no ROI transfer, no localized
-      harmonics) or "pairwise" (stop after the pairwise maps).
+    last_stage : "roi" (everything), "groupwise" (stop after the groupwise stage, the global CCLB or in a partial
+      collection the scans placed together: no ROI transfer, no localized harmonics) or "pairwise" (stop after the
+      pairwise maps).
     runner : where the per-shape and per-edge tasks run (core.executor): this process by default, a Dask
       cluster with core.dask_runner.DaskRunner; the results are the same. Each item of ``shapes`` may then
       also be a handle of that runner (e.g. a future of a task that reads the mesh on a worker).
