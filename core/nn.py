@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 KDTREE_MAX_DIM = 8
-_BLOCK_ELEMENTS = 1 << 23  # distance-block budget (elements), ~32 MB in float32
+BLOCK_ELEMENTS = 1 << 23  # distance-block budget (elements), ~32 MB in float32
 
 
 def nearest_neighbors(points: np.ndarray, queries: np.ndarray, *, method: str = "auto") -> np.ndarray:
@@ -58,7 +58,7 @@ def _brute_force(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
     n = len(points)
     p, q = augmented_points(points), augmented_queries(queries)
     out = np.empty(len(q), dtype=np.int64)
-    block = max(1, _BLOCK_ELEMENTS // max(1, n))
+    block = max(1, BLOCK_ELEMENTS // max(1, n))
     for start in range(0, len(q), block):
         out[start : start + block] = np.argmax(q[start : start + block] @ p.T, axis=1)
     return out

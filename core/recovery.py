@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .nn import _BLOCK_ELEMENTS, augmented_points, augmented_queries, nearest_neighbors
+from .nn import BLOCK_ELEMENTS, augmented_points, augmented_queries, nearest_neighbors
 
 QUERIES_PER_CELL = 16  # a search's level has about this many queries per cell (SearchIndex.level)
 NEAR_RINGS = 2  # rings of cells around a query's nearest sample searched
@@ -147,7 +147,7 @@ def _nearest_two(p_rows: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndar
     """((m,), (m,)) the nearest and second nearest of the augmented rows p_rows (r >= 2, d + 1) to each augmented
     query (m, d + 1)."""
     first, second = np.empty(len(q), dtype=np.int64), np.empty(len(q), dtype=np.int64)
-    block = max(1, _BLOCK_ELEMENTS // max(1, len(p_rows)))
+    block = max(1, BLOCK_ELEMENTS // max(1, len(p_rows)))
     for start in range(0, len(q), block):
         score = q[start : start + block] @ p_rows.T
         first[start : start + block] = best = np.argmax(score, axis=1)

@@ -69,29 +69,32 @@ def placed_part(part, reference, p2p: np.ndarray, scale: float = 1.0) -> np.ndar
     least-squares displacement spanned by the part's first TRUST_FIELD_K eigenfunctions (as in the extrinsic
     refinement, core.align.deform_part); it uses the maps only, no descriptor or truth.
     """
-    start = prepare_placement(part, reference, p2p, scale, TRUST_FIELD_K)
-    return start.aligned + start.basis @ _fit(start, reference.vertices[p2p])
+    X, images = part.vertices / scale, reference.vertices[p2p]
+    rotation, translation = orthogonal_fit(X, images)
+    aligned = X @ rotation.T + translation
+    phi, mass = part.spectrum.evecs[:, :TRUST_FIELD_K], part.spectrum.mass
+    return aligned + phi @ (phi.T @ (mass[:, None] * (images - aligned)))
 
 
-def trusted_vertices(placed: np.ndarray, reference, p2p: np.ndarray, tol: float) -> np.ndarray:
-    """(N_part,) bool: the part's vertices whose pairwise image p2p their placement (placed, (N_part, 3)) lands on
-    within ``tol`` mean edge lengths of the reference: the stage keeps that image there."""
+def trusted_vertices(placed: np.ndarray, images: np.ndarray, tol: float, spacing: float) -> np.ndarray:
+    """(N_part,) bool: the part's vertices whose pairwise image (images, (N_part, 3) its positions) their placement
+    (placed, (N_part, 3)) lands on within ``tol`` x ``spacing`` (the reference's mean edge length): the stage keeps
+    that image there; tol 0 keeps none."""
     if tol <= 0:
         return np.zeros(len(placed), dtype=bool)
-    return np.linalg.norm(placed - reference.vertices[p2p], axis=1) <= tol * mean_edge(reference.vertices,
-                                                                                       reference.faces)
+    return np.linalg.norm(placed - images, axis=1) <= tol * spacing
 
 
-def prepare_placement(part, reference, p2p: np.ndarray, scale: float, k: int) -> Placed:
-    """The rigid part of part's placement onto its pairwise images p2p (reference vertex ids: the rotation, or the
-    reflection for a mirrored scan) and its first k eigenfunctions as displacement basis (part: a core.network.Member;
-    scale: part units per reference unit)."""
-    X, Y = part.vertices / scale, reference.vertices[p2p]
-    rotation, translation = orthogonal_fit(X, Y)
+def prepare_placement(part, images: np.ndarray, image_normals: np.ndarray, scale: float, k: int) -> Placed:
+    """The rigid part of part's placement onto its pairwise images (N_part, 3) (the rotation, or the reflection for
+    a mirrored scan) and its first k eigenfunctions as displacement basis. part: a core.network.Member; image_normals
+    (N_part, 3): the reference's normals at the images; scale: part units per reference unit."""
+    X = part.vertices / scale
+    rotation, translation = orthogonal_fit(X, images)
     normals = vertex_normals(part.vertices, part.faces) @ rotation.T
     # faces wound the other way (a mirrored scan whose winding was kept or turned round with it, a mesh inside out)
     # give normals facing in: the closest points compare them with the reference's at the images
-    if np.median(np.einsum("ij,ij->i", normals, vertex_normals(reference.vertices, reference.faces)[p2p])) < 0:
+    if np.median(np.einsum("ij,ij->i", normals, image_normals)) < 0:
         normals = -normals
     return Placed(X @ rotation.T + translation, part.spectrum.evecs[:, :k], part.spectrum.mass, normals, X,
                   mean_edge(X, part.faces))
@@ -211,10 +214,13 @@ def synchronized_stages(members, refined, parts, scales: dict, settings, last_st
     reference = members[0]
     V0 = reference.vertices
     spacing = mean_edge(V0, reference.faces)
+    normals_0 = vertex_normals(V0, reference.faces)
     held = [i for i in range(1, len(members)) if parts[i]]
+    images = {i: V0[refined[(i, 0)]] for i in range(1, len(members))}
     k = max(settings.partial_deform_sizes)
-    shapes = [prepare_placement(members[i], reference, refined[(i, 0)], scales.get(i, 1.0), k) for i in held]
-    starts = [s.aligned + s.basis @ _fit(s, V0[refined[(i, 0)]]) for s, i in zip(shapes, held, strict=True)]
+    shapes = [prepare_placement(members[i], images[i], normals_0[refined[(i, 0)]], scales.get(i, 1.0), k)
+              for i in held]
+    starts = [s.aligned + s.basis @ _fit(s, images[i]) for s, i in zip(shapes, held, strict=True)]
     overlaps = {}
     for a in range(len(held)):
         for b in range(a + 1, len(held)):
@@ -222,26 +228,25 @@ def synchronized_stages(members, refined, parts, scales: dict, settings, last_st
             if found is not None:
                 overlaps[(a, b)] = found
     stages = ["groupwise"] + (["roi"] if last_stage == "roi" else [])
-    normals_0 = vertex_normals(V0, reference.faces)
     embeddings, trusted = {}, {}
     for n_stage, stage in enumerate(stages):
         weights = None
         if stage == "roi":
             # a focus within each scan: normalised to mean 1 over its area, so that the balance between a scan's
             # closest points and its agreement with the others stays the groupwise stage's
-            weights = [w / float(members[i].spectrum.mass @ w) for i in held
-                       for w in [1.0 + settings.sync_roi_weight * roi_functions[i]]]
-        placements = joint_placement(
+            weights = []
+            for i in held:
+                w = 1.0 + settings.sync_roi_weight * roi_functions[i]
+                weights.append(w / float(members[i].spectrum.mass @ w))
+        placements = dict(zip(held, joint_placement(
             shapes, starts, V0, normals_0, overlaps, coupling=settings.sync_coupling, weights=weights,
             progress=None if report is None else
-            lambda f, n=n_stage, s=stage: report((n + f) / len(stages), f"{s} stage: scans placed together"))
-        emb = [V0] + [V0[refined[(i, 0)]] for i in range(1, len(members))]
-        keep: list = [None] * len(members)
-        for i, P in zip(held, placements, strict=True):
-            emb[i] = P
-            keep[i] = trusted_vertices(P, reference, refined[(i, 0)], settings.partial_trust_tol)
-        embeddings[stage] = [e.astype(np.float32) for e in emb]
-        trusted[stage] = keep
+            lambda f, n=n_stage, s=stage: report((n + f) / len(stages), f"{s} stage: scans placed together")),
+            strict=True))
+        embeddings[stage] = [V0.astype(np.float32)] + [placements.get(i, images[i]).astype(np.float32)
+                                                       for i in range(1, len(members))]
+        trusted[stage] = [trusted_vertices(placements[i], images[i], settings.partial_trust_tol, spacing)
+                          if i in placements else None for i in range(len(members))]
     return Synchronized(embeddings, trusted, [(held[a], held[b], len(rows)) for (a, b), (rows, _) in overlaps.items()])
 
 
