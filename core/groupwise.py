@@ -30,6 +30,10 @@ from .roi import support
 from .sampling import farthest_point_sampling
 from .settings import Settings
 
+# round trips per shape behind an edge's weight (round_trip_weights): a third of the cost of starting from all
+# 1500 samples, with the same cactus figures to 2 % (groupwise all-vertex 0.00585 against 0.00587)
+ROUND_TRIP_STARTS = 500
+
 
 @dataclass(frozen=True)
 class LocalBasis:
@@ -90,7 +94,8 @@ def consistent_zoomout(
     evecs : n arrays (N_i, >= max(sizes)) Phi_i; evals : n arrays (>= max(sizes),); samples : n arrays (s_i,)
     vertex ids the iterations run on; maps : {(i, j): (s_i,) vertex ids on j}, the vertex map i -> j at
     samples[i] (the network's edges; any vertex of j, e.g. from the pairwise stage). sizes : ascending basis
-    sizes. ratio : latent size m = max(1, int(ratio * k)) (pyFM's cclb_ratio). weights : CCLB edge weights.
+    sizes. ratio : latent size m = max(1, int(ratio * k)) (pyFM's cclb_ratio). weights : CCLB edge weights, "icsm",
+    "adjacency" or {(i, j): w >= 0} keyed like ``maps`` (e.g. round_trip_weights).
     local : the roi stage's localized harmonics (None: global only); beta weights their block. searches :
     optional n search indices (core.recovery; None entries: exhaustive) for the images. progress : optional
     callable(k) after each size.
@@ -101,6 +106,12 @@ def consistent_zoomout(
         if p2p.shape != (len(samples[i]),):
             raise ValueError(f"edge ({i}, {j}): expected a vertex map at the {len(samples[i])} samples of shape {i}, "
                              f"got shape {p2p.shape}")
+    if isinstance(weights, dict):
+        missing = sorted(set(maps) - set(weights))
+        if missing:
+            raise ValueError(f"consistent_zoomout: no weight for the edges {missing}")
+        # the functional map j -> i of edge (i, j) carries its weight
+        weights = {(j, i): weights[(i, j)] for i, j in maps}
     rows = [evecs[i][samples[i]] for i in range(n)]
     local_rows = None if local is None else {i: local.evecs[i][samples[i]] for i in local.evecs}
     cclb = local_cclb = Z = None
@@ -155,6 +166,8 @@ def _local_step(local: LocalBasis, local_rows: dict, maps: dict, weights):
         if i in index and j in index and len(local.rows[i]) > local.evecs[i].shape[1]:
             r = local.rows[i]
             fms[(index[j], index[i])] = fm_from_p2p(p2p[r], local.evecs[j], local_rows[i][r], None)
+    if isinstance(weights, dict):
+        weights = {(a, b): weights[(shapes[a], shapes[b])] for a, b in fms}
     cclb = consistent_latent_basis(fms, [local.evals[i] for i in shapes], local.m, weights=weights)
     Z = {i: cclb.Y[index[i]] for i in shapes}
     return Z, cclb, {i: local_rows[i] @ Z[i] for i in shapes}
@@ -207,10 +220,12 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
         if report is not None:
             report(done[0] / steps, f"{stage} stage, basis size {k}")
 
+    weights = (round_trip_weights(members, refined, [_trip_starts(m, settings) for m in members])
+               if settings.cycle_weights == "round_trip" else settings.cycle_weights)
     cclb = None
     if global_latent is None:
         run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
-                                 weights=settings.cycle_weights, searches=searches,
+                                 weights=weights, searches=searches,
                                  progress=lambda k: step(k, "groupwise"))
         global_latent, cclb = run.Y, run.cclb
     embeddings = {"groupwise": [_embedding(e, y, None, None, 0.0, i)
@@ -231,11 +246,35 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
     # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI
     beta = settings.latent_beta * np.sqrt(roi_share)
     roi_run = consistent_zoomout(evecs, evals, samples_roi, start, roi_sizes,
-                                 ratio=settings.latent_ratio, weights=settings.cycle_weights, local=basis, beta=beta,
+                                 ratio=settings.latent_ratio, weights=weights, local=basis, beta=beta,
                                  searches=searches, progress=lambda k: step(k, "roi"))
     embeddings["roi"] = [_embedding(e[:, :roi_run.k], y, basis, roi_run.Z, beta, i)
                          for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))]
     return Stages(embeddings, global_latent, cclb, roi_run.local_cclb)
+
+
+def round_trip_weights(members, refined, starts: list) -> dict:
+    """{(i, j): w_ij} CCLB weights of the network's edges from their pairwise maps' round trips i -> j -> i.
+
+    members : the shapes (core.network.Member); refined : their EdgeMaps; starts : per shape the (r_i,) vertices
+    the round trips start from. d_ij is the mean distance / sqrt(area_i) between a sample and its image through
+    j and back; w_ij = 1 / (1 + d_ij / median d), so the edges as faithful as the usual one weigh about the same
+    and an edge whose two maps disagree weighs less. An edge without its reverse takes the median.
+    Why: an edge's functional-map residual in the latent basis does not tell an exact map from a noisy one (on
+    cactus the exact edges 0 <-> 7 had larger residuals than their noisy neighbours 6 <-> 7, 7 <-> 8), and with
+    equal weights the consensus moved an exact map 7 -> 0 by 0.003 sqrt(area); a vertex map's round trip is 0
+    where both directions are exact and grows with gross errors (1 <-> 2: 0.016, 0 <-> 7: 0).
+    """
+    trip = {}
+    for i, j in refined:
+        if (j, i) in refined:
+            back = refined.on((j, i), refined.on((i, j), starts[i]))
+            gap = np.linalg.norm(members[i].vertices[back] - members[i].vertices[starts[i]], axis=1)
+            trip[(i, j)] = float(gap.mean() / members[i].spectrum.scale)
+    usual = float(np.median(list(trip.values()))) if trip else 0.0
+    if usual <= 0.0:  # every round trip exact (or none known): nothing tells the edges apart
+        return dict.fromkeys(refined, 1.0)
+    return {e: 1.0 / (1.0 + trip.get(e, usual) / usual) for e in refined}
 
 
 def _local_network(local, network) -> list[int]:
@@ -262,10 +301,18 @@ def _local_basis(members, local, with_roi, samples, settings: Settings) -> tuple
     return basis, samples_roi
 
 
+def _trip_starts(member, settings: Settings) -> np.ndarray:
+    """(r,) vertices the round trips of round_trip_weights start from: the first ROUND_TRIP_STARTS farthest-point
+    samples of the shape (a prefix is a farthest-point sample too), or every vertex of a shape run unsampled."""
+    sampling = member.sampling or shape_sampling(member.vertices, member.faces, member.spectrum.mass, settings)
+    return np.arange(member.n) if sampling.samples is None else sampling.samples[:ROUND_TRIP_STARTS]
+
+
 def _samples(member, settings: Settings) -> np.ndarray:
     """(s,) sorted vertex ids the consistent refinement runs on: ZoomOut's samples, or every vertex."""
     sampling = member.sampling or shape_sampling(member.vertices, member.faces, member.spectrum.mass, settings)
     return np.arange(member.n) if sampling.samples is None else np.sort(sampling.samples)
 
 
-__all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "schedule"]
+__all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "round_trip_weights",
+           "schedule"]

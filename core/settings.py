@@ -146,11 +146,15 @@ class Settings:
       lmh_mu, lmh_eta: locality and orthogonality weights, read as lmh_mode says ("auto" uses lmh_eta as in
         "relative" and searches mu).
       lmh_mass_target: mean ROI mass fraction the "auto" mode aims for.
-      cycle_weights: CCLB edge weights, "adjacency" (1 on every edge, default) or "icsm" (pyFM's
-        cycle-consistency weights, with the correct composition order). icsm's linear program blames as few
-        edges as it can, so an edge shared by two bad triangles is switched off even when it is the good one:
-        on a generated partial collection it turned off the one accurate edge pair (ROI error 0.22 vs 0.018
-        with adjacency), and the dossier's noisy-network test also favours adjacency (§23).
+      cycle_weights: CCLB edge weights of the groupwise and roi stages: "round_trip" (default: each edge weighed
+        by how far its pairwise maps' round trip i -> j -> i strays, w = 1 / (1 + d_ij / median d),
+        core.groupwise.round_trip_weights), "adjacency" (1 on every edge) or "icsm" (pyFM's cycle-consistency
+        weights, with the correct composition order). Mean error / sqrt(area), all vertices, adjacency ->
+        round_trip: cactus groupwise 0.00666 -> 0.00587 (pairwise 0.00612; its exact map 7 -> 0 stays exact),
+        roi 0.00499 -> 0.00399; cats groupwise 0.0314 -> 0.0290, roi 0.0218 -> 0.0215 (ROI errors within 2 %).
+        icsm's linear program blames as few edges as it can, so an edge shared by two bad triangles is switched
+        off even when it is the good one (cactus groupwise 0.00748), and the dossier's noisy-network test also
+        favours adjacency over icsm (§23).
       lmh_complement: the localized harmonics are orthogonal to this many global harmonics (of the reference's
         band on a part).
       latent_beta: weight of the local (LMH) block against the global block in the pointwise recovery, relative
@@ -237,7 +241,7 @@ class Settings:
     lmh_mu: float = 30.0
     lmh_eta: float = 1e4
     lmh_mass_target: float = 0.95
-    cycle_weights: str = "adjacency"
+    cycle_weights: str = "round_trip"
     latent_beta: float = 4.0
     sync_coupling: float = 1.0
     sync_roi_weight: float = 4.0
@@ -254,7 +258,7 @@ class Settings:
             "inversion_fill": ("random", "nearest"),
             "roi_transfer": ("pointwise", "functional"),
             "lmh_mode": ("auto", "relative", "absolute"),
-            "cycle_weights": ("icsm", "adjacency"),
+            "cycle_weights": ("round_trip", "icsm", "adjacency"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:

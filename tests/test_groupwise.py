@@ -5,13 +5,18 @@ noisy ones, the roi stage beats the pairwise maps on the ROI, and point maps are
 close to the true surface point as the vertex maps they refine.
 """
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 from mesh_helpers import one_ring
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from core.collection import refine_collection
 from core.evaluate import mean_geodesic_error
-from core.groupwise import consistent_zoomout, schedule
+from core.groupwise import consistent_zoomout, round_trip_weights, schedule
+from core.network import EdgeMaps
 from core.settings import Settings
 from core.spectra import compute_spectrum
 from core.synthetic import ball_roi_faces, make_collection
@@ -55,6 +60,39 @@ def test_exact_maps_stay_put(collection, spectra):
         near = np.array([p in ring[t] for p, t in zip(p2p[~kept], truth[~kept], strict=True)], dtype=bool)
         within = (kept.sum() + near.sum()) / len(kept)
         assert within >= 0.93 and kept.mean() >= 0.75, ((i, j), kept.mean(), within)
+
+
+def test_round_trip_weights_keep_true_maps_that_a_corrupted_pair_would_move(collection, spectra):
+    """The network's star edges carry the true maps; its chain edges (1 <-> 2 <-> 3) are grossly wrong: each image
+    is the truth of the vertex nearest to it turned by 60 degrees about the shape's centroid. Weighed by their round
+    trips the wrong edges count for little: the refined maps to the reference are at least 30 % closer to the
+    truth than with equal weights (measured 0.0090 against 0.0144; 0.0076 from true maps alone, the latent
+    recovery's floor at K = 40 on 1200 vertices), and every wrong edge weighs less than every true one."""
+    n = len(collection.shapes)
+    edges = [(i, j) for i in range(n) for j in range(n) if i != j and (0 in (i, j) or abs(i - j) == 1)]
+    slid = {e for e in edges if 0 not in e}
+    turn = Rotation.from_euler("z", 60, degrees=True).as_matrix()
+    maps = EdgeMaps()
+    for i, j in edges:
+        p2p = collection.truth(i, j)
+        if (i, j) in slid:
+            vertices = collection.shapes[i].vertices
+            centre = vertices.mean(axis=0)
+            p2p = p2p[cKDTree(vertices).query((vertices - centre) @ turn.T + centre)[1]]
+        maps[(i, j)] = p2p
+    members = [SimpleNamespace(vertices=s.vertices, spectrum=spec) for s, spec in zip(collection.shapes, spectra,
+                                                                                       strict=True)]
+    samples = [np.arange(len(s.vertices)) for s in collection.shapes]
+    weights = round_trip_weights(members, maps, samples)
+    assert max(weights[e] for e in slid) < min(weights[e] for e in edges if 0 in e), weights
+    errors = {}
+    for name, w in (("round trip", weights), ("equal", "adjacency")):
+        out = consistent_zoomout([s.evecs for s in spectra], [s.evals for s in spectra], samples,
+                                 {e: maps[e] for e in edges}, schedule(10, 40, 5), weights=w)
+        ref = collection.shapes[0]
+        errors[name] = np.mean([mean_geodesic_error(ref.vertices, ref.faces, out.maps[(i, 0)], collection.truth(i, 0))
+                                for i in range(1, n)])
+    assert errors["round trip"] < 0.7 * errors["equal"], errors
 
 
 def test_consistent_refinement_improves_noisy_maps(collection, spectra):
