@@ -149,9 +149,10 @@ class Settings:
       cycle_weights: CCLB edge weights of the groupwise and roi stages: "round_trip" (default: each edge weighed
         by how far its pairwise maps' round trip i -> j -> i strays, w = 1 / (1 + d_ij / median d),
         core.groupwise.round_trip_weights), "adjacency" (1 on every edge) or "icsm" (pyFM's cycle-consistency
-        weights, with the correct composition order). Mean error / sqrt(area), all vertices, adjacency ->
-        round_trip: cactus groupwise 0.00666 -> 0.00587 (pairwise 0.00612; its exact map 7 -> 0 stays exact),
-        roi 0.00499 -> 0.00399; cats groupwise 0.0314 -> 0.0290, roi 0.0218 -> 0.0215 (ROI errors within 2 %).
+        weights, with the correct composition order). bench/collection.py, mean error / sqrt(area), all | ROI,
+        adjacency -> round_trip: cactus groupwise 0.0076 | 0.0054 -> 0.0067 | 0.0054 (pairwise 0.0070 | 0.0050;
+        its exact map 7 -> 0 stays exact), roi 0.0057 | 0.0045 -> 0.0046 | 0.0048; cats groupwise 0.0375 ->
+        0.0351, roi 0.0273 | 0.0058 -> 0.0268 | 0.0058; camel groupwise cycle error 0.835 -> 0.839 (pyFM 0.887).
         icsm's linear program blames as few edges as it can, so an edge shared by two bad triangles is switched
         off even when it is the good one (cactus groupwise 0.00748), and the dossier's noisy-network test also
         favours adjacency over icsm (§23).
