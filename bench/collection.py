@@ -436,6 +436,10 @@ def run_collection(col, method, every, with_pyfm_pairwise):
     method_name = "scans placed together" if col.partial else sizes(col.settings)
     print(f"ours ({method_name}): {ours_wall:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in timings.items())
           + ", the rest: the roi stage's vertex maps)", flush=True)
+    start = result.diagnostics.get("roi_start")
+    if start and start["distortion"]:
+        print(f"roi stage from size {start['sizes'][0]} (map distortion by first size: " + ", ".join(
+            f"{k} {v:.4f}" for k, v in start["distortion"].items()) + ")", flush=True)
     failed = {col.names[i]: reason for i, reason in result.failed.items()}
     for name, reason in failed.items():
         print(f"  not refined: {name}: {reason}", flush=True)
@@ -548,6 +552,7 @@ def run_collection(col, method, every, with_pyfm_pairwise):
         "scoring_seconds": scoring,
         "pairwise_vs_dense_zoomout": vs_dense,
         "lmh": result.diagnostics.get("shapes", []),
+        "roi_start": result.diagnostics.get("roi_start"),
         "warnings": result.diagnostics.get("warnings", []),
     }
     record["targets"] = targets(col, record)

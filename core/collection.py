@@ -194,7 +194,7 @@ def refine_collection(
         if not partial:
             timings["lmh"] = time.perf_counter() - t
 
-    embeddings, global_cclb, local_cclb, groupwise_status = {}, None, None, None
+    embeddings, global_cclb, local_cclb, groupwise_status, roi_start = {}, None, None, None, None
     # a partial scan matched to the reference: placed onto it by its pairwise map (the pairwise point maps project
     # it there), and by the groupwise stages together with the other scans (core.synchronize)
     scales = {i: edge_info.get((order[i], 0), {}).get("diagnostics", {}).get("scale", 1.0) for i in range(1, n)}
@@ -232,7 +232,7 @@ def refine_collection(
         stages = consistent_stages(members, refined, local, settings, last_stage, roi_share, warnings,
                                    lambda f, m: report(0.9 + 0.1 * f, m),
                                    None if held is None else [held[f"Y_{i}"] for i in range(n)])
-        embeddings, local_cclb = stages.embeddings, stages.local_cclb
+        embeddings, local_cclb, roi_start = stages.embeddings, stages.local_cclb, stages.roi_start
         if held is None:
             global_cclb = _cclb_diagnostics(stages.cclb)
             if key is not None:
@@ -255,6 +255,7 @@ def refine_collection(
         "last_stage": last_stage,
         "pairwise_edges": [{"shapes": [a, b], **e} for (a, b), e in sorted(edge_info.items())],
         "groupwise_stage": groupwise_status,
+        "roi_start": roi_start,
         "synchronization": synchronization,
     }
     return CollectionResult(

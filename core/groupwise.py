@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .cclb import CCLB, consistent_latent_basis
 from .maps import fm_from_p2p
@@ -180,13 +181,15 @@ class Stages:
     embeddings : {stage: per shape the (N_i, d) float32 latent embedding its dense vertex maps are read from};
     global_latent : per shape the groupwise stage's (k, m) latent basis Y_i (ROI-independent: what a rerun with
     another ROI may reuse); cclb : the groupwise stage's last CCLB, None when global_latent was given;
-    local_cclb : the roi stage's last localized CCLB, or None.
+    local_cclb : the roi stage's last localized CCLB, or None; roi_start : how the roi stage's first size was
+    chosen ({"sizes": the sizes run, "distortion": {first size: map_distortion of its maps}}), or None.
     """
 
     embeddings: dict
     global_latent: list
     cclb: CCLB | None
     local_cclb: CCLB | None
+    roi_start: dict | None = None
 
 
 def consistent_stages(members, refined, local, settings: Settings, last_stage: str, roi_share: float,
@@ -212,7 +215,8 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
     start = {(i, j): refined.on((i, j), samples[i]) for i, j in network}
     # the roi stage's sizes follow the groupwise stage's in the progress fraction
     roi_sizes = schedule(min(settings.roi_k_init, k_final), k_final, settings.cclb_step)
-    steps = (len(sizes) if global_latent is None else 0) + (len(roi_sizes) if last_stage == "roi" else 0)
+    steps = (len(sizes) if global_latent is None else 0) + (len(roi_sizes) + (len(roi_sizes) > 1)
+                                                             if last_stage == "roi" else 0)
     done = [0]
 
     def step(k: int, stage: str) -> None:
@@ -245,12 +249,47 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
     # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
     # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI
     beta = settings.latent_beta * np.sqrt(roi_share)
-    roi_run = consistent_zoomout(evecs, evals, samples_roi, start, roi_sizes,
-                                 ratio=settings.latent_ratio, weights=weights, local=basis, beta=beta,
-                                 searches=searches, progress=lambda k: step(k, "roi"))
+    runs = {}
+    # from roi_k_init, the restart corrects gross errors of the pairwise maps (cactus, the cats: roi all-vertex
+    # error 0.0046 / 0.0268 against 0.0067 / 0.0351 at the final size alone) but blurs maps that are already
+    # near-exact (generated 5 x 2500: 0.0054 against 0.0028); whichever distorts the shapes less is kept
+    for first in sorted({roi_sizes[0], k_final}):
+        run_sizes = roi_sizes if first == roi_sizes[0] else [k_final]
+        runs[first] = consistent_zoomout(evecs, evals, samples_roi, start, run_sizes,
+                                         ratio=settings.latent_ratio, weights=weights, local=basis, beta=beta,
+                                         searches=searches, progress=lambda k: step(k, "roi"))
+    distortion = ({first: map_distortion(members, run.maps, samples_roi) for first, run in runs.items()}
+                  if len(runs) > 1 else {})
+    roi_run = runs[min(distortion, key=distortion.get)] if distortion else runs[roi_sizes[0]]
     embeddings["roi"] = [_embedding(e[:, :roi_run.k], y, basis, roi_run.Z, beta, i)
                          for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))]
-    return Stages(embeddings, global_latent, cclb, roi_run.local_cclb)
+    return Stages(embeddings, global_latent, cclb, roi_run.local_cclb,
+                  {"sizes": roi_run.sizes, "distortion": distortion})
+
+
+def map_distortion(members, maps: dict, samples: list, neighbours: int = 6) -> float:
+    """How much a network's vertex maps stretch the shapes: the mean over edges (i, j) of
+    mean |d_j(p(a), p(b)) - d_i(a, b)| / mean d_i(a, b) over each sample a of i and its ``neighbours`` nearest
+    samples b, d the Euclidean distance / sqrt(area) (core.network.Member vertices and spectrum scale).
+
+    maps : {(i, j): (s_i,) vertex ids on j at samples[i]}; samples : per shape (s_i,) vertex ids. A data-free score
+    of near-isometric maps: a blurred map collapses neighbours, a wrong region tears them apart. On cactus, the
+    cats and a generated collection it ranked the roi stage's two starts as their errors against the truth do.
+    """
+    pairs = {}
+    scores = []
+    for (i, j), p2p in maps.items():
+        if i not in pairs:
+            points = members[i].vertices[samples[i]] / members[i].spectrum.scale
+            k = min(neighbours + 1, len(points))
+            near = cKDTree(points).query(points, k=k)[1][:, 1:]
+            a, b = np.repeat(np.arange(len(points)), k - 1), near.ravel()
+            pairs[i] = (a, b, np.linalg.norm(points[a] - points[b], axis=1))
+        a, b, d_i = pairs[i]
+        images = members[j].vertices[p2p] / members[j].spectrum.scale
+        d_j = np.linalg.norm(images[a] - images[b], axis=1)
+        scores.append(float(np.abs(d_j - d_i).mean() / d_i.mean()))
+    return float(np.mean(scores))
 
 
 def round_trip_weights(members, refined, starts: list) -> dict:
@@ -314,5 +353,5 @@ def _samples(member, settings: Settings) -> np.ndarray:
     return np.arange(member.n) if sampling.samples is None else np.sort(sampling.samples)
 
 
-__all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "round_trip_weights",
-           "schedule"]
+__all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "map_distortion",
+           "round_trip_weights", "schedule"]

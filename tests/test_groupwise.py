@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from core.collection import refine_collection
 from core.evaluate import mean_geodesic_error
-from core.groupwise import consistent_zoomout, round_trip_weights, schedule
+from core.groupwise import consistent_zoomout, map_distortion, round_trip_weights, schedule
 from core.network import EdgeMaps
 from core.settings import Settings
 from core.spectra import compute_spectrum
@@ -95,6 +95,30 @@ def test_round_trip_weights_keep_true_maps_that_a_corrupted_pair_would_move(coll
     assert errors["round trip"] < 0.7 * errors["equal"], errors
 
 
+def test_map_distortion_grows_with_a_blurred_or_torn_map(collection, spectra):
+    """The roi stage keeps the start that distorts the shapes less (core.groupwise.map_distortion): the true maps
+    score lower than the same maps blurred (each image moved to the nearest of 100 vertices of the target) or torn
+    (the images of a fifth of the vertices, one region, sent to another region)."""
+    members = [SimpleNamespace(vertices=s.vertices, spectrum=spec) for s, spec in zip(collection.shapes, spectra,
+                                                                                       strict=True)]
+    samples = [np.arange(len(s.vertices)) for s in collection.shapes]
+    n = len(collection.shapes)
+    true = {(i, 0): collection.truth(i, 0) for i in range(1, n)}
+    ref = collection.shapes[0].vertices
+    coarse = np.linspace(0, len(ref) - 1, 100).astype(np.int64)
+    blurred = {e: coarse[cKDTree(ref[coarse]).query(ref[p2p])[1]] for e, p2p in true.items()}
+    torn = {}
+    for (i, j), p2p in true.items():
+        vertices = collection.shapes[i].vertices
+        region = np.argsort(vertices[:, 0])[-len(vertices) // 5:]
+        p2p = p2p.copy()
+        p2p[region] = p2p[np.argsort(vertices[:, 0])[:len(region)]]
+        torn[(i, j)] = p2p
+    score = {name: map_distortion(members, maps, samples) for name, maps in
+             (("true", true), ("blurred", blurred), ("torn", torn))}
+    assert score["true"] < score["blurred"] and score["true"] < score["torn"], score
+
+
 def test_consistent_refinement_improves_noisy_maps(collection, spectra):
     """30 % of every edge's images replaced at random: the consistent refinement brings each edge well below."""
     rng = np.random.default_rng(0)
@@ -125,9 +149,11 @@ def refined(collection):
 
 
 @pytest.mark.xfail(strict=True, reason="a full generated collection whose ZoomOut maps are near-exact (a tenth of "
-                   "an edge off on the ROI): the latent recovery of the roi stage does not keep vertex-exact matches "
-                   "(default settings, 4 x 1200 vertices: ROI 0.0035 pairwise, 0.0050 roi); the partial collections' "
-                   "stage keeps them (tests/test_synchronize.py)")
+                   "an edge off on the ROI): the roi stage, even run at the final size alone (its start of least "
+                   "distortion here), does not keep vertex-exact matches (default settings, 4 x 1200 vertices: ROI "
+                   "0.0032 pairwise, 0.0049 roi; 5 x 2500, seeds 0 / 1 / 2: 0.0033 / 0.0031 / 0.0029 pairwise, "
+                   "0.0031 / 0.0031 / 0.0035 roi); the partial collections' stage keeps them "
+                   "(tests/test_synchronize.py)")
 def test_roi_stage_beats_the_pairwise_maps_on_the_roi(collection, refined):
     ref = collection.shapes[0]
     roi_0 = refined.roi_mask(0)
