@@ -246,21 +246,21 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
     # restart from a coarse size corrects gross errors but blurs fine matches the pairwise maps hold (cats: 55 %
     # of the head's truth rows exact after ZoomOut, 30 % after the groupwise stage), and the ROI needs those
     start = {(i, j): refined.on((i, j), samples_roi[i]) for i, j in network}
-    # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
-    # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI
-    beta = settings.latent_beta * np.sqrt(roi_share)
     runs = {}
     # from roi_k_init, the restart corrects gross errors of the pairwise maps (cactus, the cats: roi all-vertex
     # error 0.0046 / 0.0268 against 0.0067 / 0.0351 at the final size alone) but blurs maps that are already
     # near-exact (generated 5 x 2500: 0.0054 against 0.0028); whichever distorts the shapes less is kept
     for first in sorted({roi_sizes[0], k_final}):
-        run_sizes = roi_sizes if first == roi_sizes[0] else [k_final]
-        runs[first] = consistent_zoomout(evecs, evals, samples_roi, start, run_sizes,
-                                         ratio=settings.latent_ratio, weights=weights, local=basis, beta=beta,
-                                         searches=searches, progress=lambda k: step(k, "roi"))
-    distortion = ({first: map_distortion(members, run.maps, samples_roi) for first, run in runs.items()}
+        run_sizes = roi_sizes if first < k_final else [k_final]
+        # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
+        # harmonics: scaled back, beta = 1 weighs a localized and a global function alike on the ROI
+        beta = (settings.latent_beta if first < k_final else settings.latent_beta_final) * np.sqrt(roi_share)
+        runs[first] = (beta, consistent_zoomout(evecs, evals, samples_roi, start, run_sizes,
+                                                ratio=settings.latent_ratio, weights=weights, local=basis, beta=beta,
+                                                searches=searches, progress=lambda k: step(k, "roi")))
+    distortion = ({first: map_distortion(members, run.maps, samples_roi) for first, (_, run) in runs.items()}
                   if len(runs) > 1 else {})
-    roi_run = runs[min(distortion, key=distortion.get)] if distortion else runs[roi_sizes[0]]
+    beta, roi_run = runs[min(distortion, key=distortion.get) if distortion else roi_sizes[0]]
     embeddings["roi"] = [_embedding(e[:, :roi_run.k], y, basis, roi_run.Z, beta, i)
                          for i, (e, y) in enumerate(zip(evecs, roi_run.Y, strict=True))]
     return Stages(embeddings, global_latent, cclb, roi_run.local_cclb,

@@ -163,6 +163,11 @@ class Settings:
         so 1 weighs a localized and a global function alike there; the paper's unweighted Eq. 7 is
         1 / sqrt(share)). With 10 localized against 90 global latent vectors, 4 lets the localized block
         lead on the ROI, as the paper's single pass at K 40 / M 30 did.
+      latent_beta_final: latent_beta of the roi stage's run at the final size alone (the roi stage also runs from
+        roi_k_init and keeps the start whose maps distort the shapes less, core.groupwise.map_distortion). There
+        the global harmonics already resolve the ROI as finely as the pairwise maps, and a leading localized
+        block only blurs them: generated 5 x 2500, seeds 0 / 1 / 2, roi ROI error 0.0031 / 0.0031 / 0.0035 with
+        4, 0.0029 / 0.0029 / 0.0027 with 1 (pairwise 0.0033 / 0.0031 / 0.0029), and the lower distortion too.
     Partial collections (core.synchronize: the groupwise and roi stages place every scan onto the reference at
     once, a smooth deformation each, held together where the scans overlap)
       sync_coupling: weight of the scans' agreement on their overlaps against their closest points on the
@@ -244,6 +249,7 @@ class Settings:
     lmh_mass_target: float = 0.95
     cycle_weights: str = "round_trip"
     latent_beta: float = 4.0
+    latent_beta_final: float = 1.0
     sync_coupling: float = 1.0
     sync_roi_weight: float = 4.0
     seed: int = 0
@@ -332,7 +338,7 @@ class Settings:
             raise ValueError(f"Settings.partial_containment must lie in (0, 1], got {self.partial_containment}")
         if not 0 < self.lmh_mass_target < 1:
             raise ValueError(f"Settings.lmh_mass_target must lie in (0, 1), got {self.lmh_mass_target}")
-        for name in ("w_descr", "w_lap", "w_dcomm", "w_orient", "lmh_mu", "lmh_eta", "latent_beta",
+        for name in ("w_descr", "w_lap", "w_dcomm", "w_orient", "lmh_mu", "lmh_eta", "latent_beta", "latent_beta_final",
                      "sync_coupling", "sync_roi_weight", "zoomout_bijective_final"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0):

@@ -148,12 +148,11 @@ def refined(collection):
     return refine_collection(shapes, roi, settings=FAST)
 
 
-@pytest.mark.xfail(strict=True, reason="a full generated collection whose ZoomOut maps are near-exact (a tenth of "
-                   "an edge off on the ROI): the roi stage, even run at the final size alone (its start of least "
-                   "distortion here), does not keep vertex-exact matches (default settings, 4 x 1200 vertices: ROI "
-                   "0.0032 pairwise, 0.0049 roi; 5 x 2500, seeds 0 / 1 / 2: 0.0033 / 0.0031 / 0.0029 pairwise, "
-                   "0.0031 / 0.0031 / 0.0035 roi); the partial collections' stage keeps them "
-                   "(tests/test_synchronize.py)")
+@pytest.mark.xfail(strict=True, reason="a full generated collection of 1200 vertices whose ZoomOut maps are "
+                   "near-exact (a tenth of an edge off on the ROI): the roi stage, even at the final size alone (its "
+                   "start of least distortion here), does not keep vertex-exact matches (default settings, 4 x 1200: "
+                   "ROI 0.0032 pairwise, 0.0038 roi; at 5 x 2500 it wins, the next test); the partial collections' "
+                   "stage keeps them (tests/test_synchronize.py)")
 def test_roi_stage_beats_the_pairwise_maps_on_the_roi(collection, refined):
     ref = collection.shapes[0]
     roi_0 = refined.roi_mask(0)
@@ -167,6 +166,28 @@ def test_roi_stage_beats_the_pairwise_maps_on_the_roi(collection, refined):
                                                  truth[rows]))
         errors[stage] = float(np.mean(per_shape))
     assert errors["roi"] < errors["pairwise"], errors
+
+
+def test_roi_stage_beats_the_pairwise_maps_on_the_roi_of_a_demo_sized_collection():
+    """A full generated collection at the demo's size (5 shapes of ~2500 vertices), default settings: the roi
+    stage's ROI error is below the pairwise stage's (measured 0.0029 against 0.0033; on seeds 1 and 2 0.0029 /
+    0.0031 and 0.0027 / 0.0029), and its all-vertex error is no worse."""
+    collection = make_collection(5, 2500, seed=0)
+    ref = collection.shapes[0]
+    roi = ball_roi_faces(ref.vertices, ref.faces, ref.landmarks["arm_l"], 0.1)
+    result = refine_collection([(s.vertices, s.faces) for s in collection.shapes], roi)
+    roi_0 = result.roi_mask(0)
+    errors = {}
+    for stage in ("pairwise", "roi"):
+        on_roi, every = [], []
+        for i in range(1, len(collection.shapes)):
+            truth = collection.truth(i, 0)
+            p2p = result.vertex_map(i, 0, stage)
+            rows = np.flatnonzero(roi_0[truth])
+            on_roi.append(mean_geodesic_error(ref.vertices, ref.faces, p2p[rows], truth[rows]))
+            every.append(mean_geodesic_error(ref.vertices, ref.faces, p2p, truth))
+        errors[stage] = (float(np.mean(on_roi)), float(np.mean(every)))
+    assert errors["roi"][0] < errors["pairwise"][0] and errors["roi"][1] <= errors["pairwise"][1], errors
 
 
 def test_point_maps_are_valid_and_refine_the_vertex_maps(collection, refined):
