@@ -136,7 +136,8 @@ class Settings:
         11 shapes, 0.0080 -> 0.0071 / 0.0059 / 0.0056; cactus, 10 shapes, 0.0070 -> 0.0053 / 0.0045 / 0.0048).
       roi_k_init: first basis size of the roi stage, which runs the same refinement from the pairwise maps with
         the localized harmonics joining the embedding at every size (cats, 5 shapes, ROI error: pairwise 0.0064,
-        roi from 40 0.0067, from the groupwise maps 0.0088-0.0106).
+        roi from 40 0.0067, from the groupwise maps 0.0088-0.0106). It also runs at the final size alone
+        (with latent_beta_final) and keeps the run whose maps distort the shapes less (diagnostics["roi_start"]).
       lmh_k, lmh_m: number K' of localized manifold harmonics per shape and M' of local latent vectors
         (paper: K' = 20, M' = 6-10).
       lmh_mode: "auto" (per shape, the smallest locality weight whose harmonics keep on average at least
