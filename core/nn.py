@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 KDTREE_MAX_DIM = 8
-BLOCK_ELEMENTS = 1 << 23  # distance-block budget (elements), ~32 MB in float32
+BLOCK_ELEMENTS = 1 << 21  # distance-block budget (elements), ~8 MB in float32
 
 
 def nearest_neighbors(points: np.ndarray, queries: np.ndarray, *, method: str = "auto") -> np.ndarray:
