@@ -247,9 +247,10 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
     # of the head's truth rows exact after ZoomOut, 30 % after the groupwise stage), and the ROI needs those
     start = {(i, j): refined.on((i, j), samples_roi[i]) for i, j in network}
     runs = {}
-    # from roi_k_init, the restart corrects gross errors of the pairwise maps (cactus, the cats: roi all-vertex
-    # error 0.0046 / 0.0268 against 0.0067 / 0.0351 at the final size alone) but blurs maps that are already
-    # near-exact (generated 5 x 2500: 0.0054 against 0.0028); whichever distorts the shapes less is kept
+    # from roi_k_init, the restart corrects gross errors of the pairwise maps (cactus, roi all-vertex error with
+    # heat geodesics: 0.0050 from 40, 0.0059 at the final size alone, pairwise 0.0061) but blurs maps that are
+    # already near-exact (generated 5 x 2500: 0.0054 against 0.0028, pairwise 0.0030); whichever distorts the
+    # shapes less is kept (bench/collection.py prints both scores: cactus and the cats keep the start from 40)
     for first in sorted({roi_sizes[0], k_final}):
         run_sizes = roi_sizes if first < k_final else [k_final]
         # Psi_i is A-orthonormal on the ROI, so its values there are ~1 / sqrt(roi_share) times those of the global
