@@ -50,8 +50,13 @@ def _worker(collection_path, partial, result_path):
 
     result = refine_collection(shapes, roi, partial=partial, progress=progress)
     # vertex maps are computed on request: the time includes those the add-on writes (the roi stage, both
-    # directions between the reference and every instance)
-    maps = {f"roi_{i}_{j}": result.vertex_map(i, j, "roi") for k in range(1, n) for i, j in ((k, 0), (0, k))}
+    # directions between the reference and every instance), read as the command line reads them (core.cli:
+    # CollectionResult.vertex_maps), with a progress call before each map
+    def map_progress(done, total, label):
+        progress(1.0, f"vertex map {done + 1} of {total}: {label}")
+
+    requests = [(i, j, "roi") for k in range(1, n) for i, j in ((k, 0), (0, k))]
+    maps = {f"roi_{i}_{j}": p2p for (i, j, _), p2p in result.vertex_maps(requests, progress=map_progress)}
     seconds = time.perf_counter() - start
     np.savez(result_path, **maps)
     print(json.dumps({"seconds": seconds, "timings": result.diagnostics["timings"],
