@@ -209,7 +209,10 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
     # views, not copies: the eigenvectors of 10 scans of 200k vertices take 1.6 GB
     evecs = [m.spectrum.evecs[:, :k_final] for m in members]
     evals = [m.spectrum.evals[:k_final] for m in members]
-    samples = [_samples(m, settings) for m in members]
+    # the consistent refinement runs on ZoomOut's samples (sorted), or on every vertex of an unsampled shape
+    samplings = [m.sampling or shape_sampling(m.vertices, m.faces, m.spectrum.mass, settings) for m in members]
+    samples = [np.arange(m.n) if g.samples is None else np.sort(g.samples)
+               for m, g in zip(members, samplings, strict=True)]
     searches = [None if m.sampling is None else m.sampling.search for m in members]
     network = sorted(refined)
     start = {(i, j): refined.on((i, j), samples[i]) for i, j in network}
@@ -224,8 +227,12 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
         if report is not None:
             report(done[0] / steps, f"{stage} stage, basis size {k}")
 
-    weights = (round_trip_weights(members, refined, [_trip_starts(m, settings) for m in members])
-               if settings.cycle_weights == "round_trip" else settings.cycle_weights)
+    weights = settings.cycle_weights
+    if weights == "round_trip" and (global_latent is None or last_stage == "roi"):
+        # from the first ROUND_TRIP_STARTS farthest-point samples (a prefix is a farthest-point sample too)
+        starts = [full if g.samples is None else g.samples[:ROUND_TRIP_STARTS]
+                  for full, g in zip(samples, samplings, strict=True)]
+        weights = round_trip_weights(members, refined, starts)
     cclb = None
     if global_latent is None:
         run = consistent_zoomout(evecs, evals, samples, start, sizes, ratio=settings.latent_ratio,
@@ -339,19 +346,6 @@ def _local_basis(members, local, with_roi, samples, settings: Settings) -> tuple
     basis = LocalBasis({i: p[:, :k_local] for i, p in psi.items()}, {i: v[:k_local] for i, v in nus.items()}, rows,
                        min(settings.lmh_m, k_local))
     return basis, samples_roi
-
-
-def _trip_starts(member, settings: Settings) -> np.ndarray:
-    """(r,) vertices the round trips of round_trip_weights start from: the first ROUND_TRIP_STARTS farthest-point
-    samples of the shape (a prefix is a farthest-point sample too), or every vertex of a shape run unsampled."""
-    sampling = member.sampling or shape_sampling(member.vertices, member.faces, member.spectrum.mass, settings)
-    return np.arange(member.n) if sampling.samples is None else sampling.samples[:ROUND_TRIP_STARTS]
-
-
-def _samples(member, settings: Settings) -> np.ndarray:
-    """(s,) sorted vertex ids the consistent refinement runs on: ZoomOut's samples, or every vertex."""
-    sampling = member.sampling or shape_sampling(member.vertices, member.faces, member.spectrum.mass, settings)
-    return np.arange(member.n) if sampling.samples is None else np.sort(sampling.samples)
 
 
 __all__ = ["ConsistentMaps", "LocalBasis", "Stages", "consistent_stages", "consistent_zoomout", "map_distortion",
