@@ -232,7 +232,8 @@ def zoomout_samples(vertices: np.ndarray, settings: Settings) -> np.ndarray | No
 def refine_pair(
     p2p_ab: np.ndarray, p2p_ba: np.ndarray, fm_ab: np.ndarray, a: PreparedShape, b: PreparedShape, settings: Settings
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Refined (p2p_ab (N_a,), p2p_ba (N_b,)) by ZoomOut in each direction or by Bijective ZoomOut."""
+    """Refined (p2p_ab (N_a,), p2p_ba (N_b,)) by ZoomOut in each direction or by Bijective ZoomOut, from the initial
+    maps p2p_ab (N_a,), p2p_ba (N_b,): the dense vertex maps of the fitted fm_ab^T and fm_ab (p2p_from_fm)."""
     k_final = settings.zoomout_k_final
     spec_a, spec_b = a.spectrum, b.spectrum
     if settings.refine == "bijective":
@@ -256,10 +257,11 @@ def refine_pair(
     w_bij = settings.zoomout_bijective_final
     args = dict(k_final=k_final, step=settings.zoomout_step, dense_sizes=settings.zoomout_dense_sizes,
                 dense=None if w_bij else True)
+    # the initial maps are the vertex maps of fm_ab and fm_ab^T: ZoomOut's first (dense) size starts from them
     final_ab, refined_ba = zoomout(fm_ab, spec_a.evecs, spec_b.evecs, spec_b.mass, samples_2=b.samples,
-                                   weights_2=b.sample_weights, search_1=a.search, **args)
+                                   weights_2=b.sample_weights, search_1=a.search, p2p_21=p2p_ba, **args)
     final_ba, refined_ab = zoomout(fm_ab.T, spec_b.evecs, spec_a.evecs, spec_a.mass, samples_2=a.samples,
-                                   weights_2=a.sample_weights, search_1=b.search, **args)
+                                   weights_2=a.sample_weights, search_1=b.search, p2p_21=p2p_ab, **args)
     if w_bij:
         # both directions' last functional maps recover each vertex map (Bijective ZoomOut's last step)
         return bijective_vertex_maps(final_ab, final_ba, spec_a.evecs[:, :k_final], spec_b.evecs[:, :k_final], w_bij,

@@ -104,11 +104,12 @@ def _cell_level(vertices: np.ndarray, ends: np.ndarray, samples: np.ndarray) -> 
 
 
 def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex | None,
-                     allowed: np.ndarray | None = None) -> np.ndarray:
+                     allowed: np.ndarray | None = None, *, sq_norms: np.ndarray | None = None) -> np.ndarray:
     """(m,) for each query row the vertex whose row of points is nearest.
 
     points : (N, d) the embedding of a shape's vertices; queries : (m, d); index : that shape's SearchIndex, or
-    None for the exhaustive search; allowed : optional (N,) bool, the only vertices that may be answers.
+    None for the exhaustive search; allowed : optional (N,) bool, the only vertices that may be answers; sq_norms :
+    optional (N,) values taking the place of the rows' squared norms (core.nn.stacked_search).
     With an index, each query is compared with the samples of a level's cells, then with the vertices near its
     nearest sample (and near its second nearest where that lies apart). On the chain's embeddings (k >= 60) the
     answer is the exhaustive one for >= 99.99 % of the queries (tests/test_recovery.py); at k = 30, for 99.2 %:
@@ -118,9 +119,9 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
         allowed = None
     if index is None:
         if allowed is None:
-            return nearest_neighbors(points, queries)
+            return nearest_neighbors(points, queries, sq_norms=sq_norms)
         ids = np.flatnonzero(allowed)
-        return ids[nearest_neighbors(points[ids], queries)]
+        return ids[nearest_neighbors(points[ids], queries, sq_norms=None if sq_norms is None else sq_norms[ids])]
     if points.ndim != 2 or queries.ndim != 2 or points.shape[1] != queries.shape[1] or len(points) != index.n:
         raise ValueError(f"points {points.shape} (an index of {index.n} vertices) and queries {queries.shape} must be "
                          f"2-D with equal widths")
@@ -128,9 +129,10 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     level = index.level(len(queries))
     samples = level.samples if allowed is None else level.samples[allowed[level.samples]]
     if len(samples) < 2:
-        return nearest_vertices(points, queries, None, allowed)
-    first, second = (level.cell[samples[h]] for h in _nearest_two(augmented_points(points[samples]), q))
-    rows = augmented_points(points[level.order])
+        return nearest_vertices(points, queries, None, allowed, sq_norms=sq_norms)
+    sample_norms, row_norms = (None, None) if sq_norms is None else (sq_norms[samples], sq_norms[level.order])
+    first, second = (level.cell[samples[h]] for h in _nearest_two(augmented_points(points[samples], sample_norms), q))
+    rows = augmented_points(points[level.order], row_norms)
     kept = None if allowed is None else allowed[level.order]
     found, score = _fine(rows, q, first, level, kept)
     # a query whose second nearest sample lies beyond the first one's neighbourhood sits between two regions

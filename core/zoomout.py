@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .maps import fm_from_p2p, fm_from_p2p_weighted, p2p_from_fm
-from .nn import nearest_neighbors
+from .nn import nearest_neighbors, stacked_search
 from .recovery import SearchIndex, nearest_vertices
 
 
@@ -33,13 +33,15 @@ def zoomout(
     dense_sizes: int = 0,
     dense: bool | None = True,
     search_1: SearchIndex | None = None,
+    p2p_21: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Refine a square functional map 1 -> 2 from size k to k_final.
 
     fm_12 : (k, k); evecs_1 : (n1, >=k_final); evecs_2 : (n2, >=k_final); mass_2 : (n2,).
     samples_2 : optional (s2,) vertices of shape 2 on which the iterations run, weights_2 their (s2,) masses
     (core.sampling.sample_mass), dense_sizes the first sizes run on every vertex anyway; search_1 : shape 1's
-    search index (core.recovery; None: exhaustive searches); see zoomout_schedule.
+    search index (core.recovery; None: exhaustive searches); p2p_21 : optional (n2,) the dense vertex map of fm_12
+    where the caller has it; see zoomout_schedule.
     Returns (fm_12 (k_final, k_final), p2p_21 (n2,) values on shape 1), the dense map of the final fm_12;
     see zoomout_schedule for ``dense=False``.
     """
@@ -48,7 +50,7 @@ def zoomout(
         raise ValueError(f"zoomout expects a square functional map, got {fm_12.shape}")
     sizes = [(k, k) for k in _sizes(k1, k_final, step)[1:]]
     return zoomout_schedule(fm_12, evecs_1, evecs_2, mass_2, sizes, samples_2=samples_2, weights_2=weights_2,
-                            dense_sizes=dense_sizes, dense=dense, search_1=search_1)
+                            dense_sizes=dense_sizes, dense=dense, search_1=search_1, p2p_21=p2p_21)
 
 
 def zoomout_schedule(
@@ -63,6 +65,7 @@ def zoomout_schedule(
     dense_sizes: int = 0,
     dense: bool | None = True,
     search_1: SearchIndex | None = None,
+    p2p_21: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """ZoomOut through a list of (k1, k2) basis sizes; rectangular sizes serve partial shapes.
 
@@ -81,6 +84,8 @@ def zoomout_schedule(
     With ``dense=False`` the vertex map of the last fm_12 is recovered on samples_2 only: p2p_21 (s2,) holds a
     vertex id of shape 1 for each vertex samples_2[q]; with ``dense=None`` it is not recovered (None), for a
     caller that recovers it otherwise (bijective_vertex_maps).
+    p2p_21 : optional (n2,) the dense vertex map of the starting fm_12 (p2p_from_fm with search_1), e.g. a pair's
+    initial map: a first size that runs on every vertex takes it instead of searching again.
     """
     k_need_1 = max([fm_12.shape[1]] + [k1 for k1, _ in sizes])
     k_need_2 = max([fm_12.shape[0]] + [k2 for _, k2 in sizes])
@@ -95,7 +100,8 @@ def zoomout_schedule(
             p2p_21 = p2p_from_fm(fm_12, evecs_1, e2, search_1=search_1)
             fm_12 = fm_from_p2p_weighted(p2p_21, evecs_1[:, :k1], e2[:, :k2], weights_2)
         else:
-            p2p_21 = p2p_from_fm(fm_12, evecs_1, evecs_2, search_1=search_1)
+            if step or p2p_21 is None:
+                p2p_21 = p2p_from_fm(fm_12, evecs_1, evecs_2, search_1=search_1)
             fm_12 = fm_from_p2p(p2p_21, evecs_1[:, :k1], evecs_2[:, :k2], mass_2)
     if dense is None:
         return fm_12, None
@@ -177,9 +183,10 @@ def bijective_vertex_maps(
     """Vertex maps (p2p_12 (n1,), p2p_21 (n2,)) of fm_12 (k2, k1) and fm_21 (k1, k2), each from one query in
     the embedding [usual ZoomOut term, bijectivity term]; evecs_1 (n1, k1), evecs_2 (n2, k2); the shapes' search
     indices (core.recovery; None: exhaustive)."""
-    w = np.sqrt(w_bij)
-    p2p_21 = nearest_vertices(np.hstack([evecs_1 @ fm_12.T, w * (evecs_1 @ fm_21)]), np.hstack([evecs_2, w * evecs_2]),
-                              search_1)
-    p2p_12 = nearest_vertices(np.hstack([evecs_2 @ fm_21.T, w * (evecs_2 @ fm_12)]), np.hstack([evecs_1, w * evecs_1]),
-                              search_2)
+    # the stacked embedding [Phi_1 C_12^T, sqrt(w) Phi_1 C_21] against queries [Phi_2, sqrt(w) Phi_2] is one search
+    # in k dimensions, not 2 k (core.nn.stacked_search): half the products of the final dense recovery
+    points_1, norms_1 = stacked_search([evecs_1 @ fm_12.T, evecs_1 @ fm_21], [1.0, w_bij])
+    points_2, norms_2 = stacked_search([evecs_2 @ fm_21.T, evecs_2 @ fm_12], [1.0, w_bij])
+    p2p_21 = nearest_vertices(points_1, evecs_2, search_1, sq_norms=norms_1)
+    p2p_12 = nearest_vertices(points_2, evecs_1, search_2, sq_norms=norms_2)
     return p2p_12, p2p_21

@@ -4,11 +4,14 @@ the chain on every vertex (issue 12): a generated pair of ~20k vertices with its
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from hypothesis import given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
 
 from core import match_pair
 from core.evaluate import mean_geodesic_error
 from core.maps import fm_from_p2p
-from core.nn import nearest_neighbors
+from core.nn import nearest_neighbors, stacked_search
 from core.pairmaps import prepare_shape
 from core.pairwise import shape_sampling
 from core.recovery import nearest_vertices, search_index
@@ -93,6 +96,37 @@ def test_every_vertex_lies_in_one_cell_of_each_level_and_in_its_neighbourhood(pa
         owner = np.repeat(np.arange(len(level.samples)), np.diff(level.near_indptr))
         pairs = set(zip(owner.tolist(), level.order[level.near_indices].tolist(), strict=True))
         assert all((c, v) in pairs for v, c in enumerate(level.cell.tolist()))
+
+
+@given(st.integers(1, 3), st.lists(st.floats(0.0, 4.0), min_size=3, max_size=3), st.integers(0, 2**16))
+@hsettings(max_examples=20, deadline=None)
+def test_a_stacked_search_in_k_dimensions_finds_the_nearest_stacked_point(n_blocks, weights, seed):
+    """core.nn.stacked_search: the answer's weighted stacked distance sum_t w_t |a_t - q|^2 is the least over all
+    points (float64 reference, float32 search: within 1e-4 of the spread of distances)."""
+    rng = np.random.default_rng(seed)
+    blocks = [rng.standard_normal((300, 12)) for _ in range(n_blocks)]
+    weights = weights[:n_blocks]
+    queries = rng.standard_normal((50, 12))
+    points, sq_norms = stacked_search(blocks, weights)
+    found = nearest_neighbors(points, queries, sq_norms=sq_norms)
+    stacked = sum(w * ((a[None, :, :] - queries[:, None, :]) ** 2).sum(axis=2) for w, a in zip(weights, blocks, strict=True))
+    best = stacked.min(axis=1)
+    spread = stacked.max(axis=1) - best + 1e-12
+    assert np.all(stacked[np.arange(len(queries)), found] - best <= 1e-4 * spread)
+
+
+def test_the_cell_search_of_a_stacked_embedding_is_its_exhaustive_search(pair):
+    """Bijective ZoomOut's final embedding [Phi_a C^T, sqrt(w) Phi_a C'] as k-dimensional points with norms: the
+    cell search agrees with the exhaustive one as on a plain embedding (>= 99 %, the rest within one ring)."""
+    points, queried = _embeddings(pair, 60, 0.0)
+    second, _ = _embeddings(pair, 60, 0.3, seed=3)
+    flat, sq_norms = stacked_search([points, second], [1.0, 0.5])
+    exact = nearest_neighbors(np.hstack([points, np.sqrt(0.5) * second]), np.hstack([queried, np.sqrt(0.5) * queried]))
+    found = nearest_vertices(flat, queried, pair["index_a"], sq_norms=sq_norms)
+    same = found == exact
+    assert same.mean() >= 0.99, f"{same.mean():.4f} of the answers are the exhaustive search's"
+    ring = _ring(pair["a"].faces, len(points))
+    assert all(ring[exact[q], found[q]] for q in np.flatnonzero(~same)), "an answer beyond one ring"
 
 
 def test_a_small_shape_is_searched_exhaustively():
