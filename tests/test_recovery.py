@@ -109,7 +109,8 @@ def test_a_stacked_search_in_k_dimensions_finds_the_nearest_stacked_point(n_bloc
     queries = rng.standard_normal((50, 12))
     points, sq_norms = stacked_search(blocks, weights)
     found = nearest_neighbors(points, queries, sq_norms=sq_norms)
-    stacked = sum(w * ((a[None, :, :] - queries[:, None, :]) ** 2).sum(axis=2) for w, a in zip(weights, blocks, strict=True))
+    stacked = sum(w * ((a[None, :, :] - queries[:, None, :]) ** 2).sum(axis=2)
+                  for w, a in zip(weights, blocks, strict=True))
     best = stacked.min(axis=1)
     spread = stacked.max(axis=1) - best + 1e-12
     assert np.all(stacked[np.arange(len(queries)), found] - best <= 1e-4 * spread)
