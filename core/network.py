@@ -18,13 +18,13 @@ import numpy as np
 
 from .diskcache import content_key
 from .executor import Failure, Task
-from .maps import fm_from_p2p, invert_p2p
+from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import MeshReport, p2p_from_user
 from .pairwise import PairMaps, PreparedShape, Sampling, match_prepared, prepare_full_shape
 from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings, match_partial
 from .settings import Settings
 from .spectra import Spectrum
-from .zoomout import final_vertex_map, zoomout
+from .zoomout import zoomout
 
 # what a failing pair raises (bad geometry for the chain, a degenerate part, a solver breakdown): the pair is
 # dropped and reported, the rest of the collection goes on
@@ -62,11 +62,11 @@ class Member:
 class EdgeMaps:
     """The pairwise stage's vertex maps by directed edge (i, j), between the clean meshes.
 
-    An edge that ZoomOut refined is kept as its final functional maps (C_ji, and C_ij where Bijective ZoomOut's
-    last step recovers it) and, where ZoomOut ran on vertex samples of i, its vertex map on them: the dense vertex
-    map costs a nearest-neighbour search over all vertices of both shapes (most of a subsampled ZoomOut's time), so
-    it is recovered only where it is used (the ROI transfer's paths, the pairwise stage's answers), and the
-    consistent refinement (core.groupwise) starts from the map on the samples.
+    An edge that ZoomOut refined on vertex samples is kept as its final functional map C_ji and its vertex
+    map on the samples: the dense vertex map costs a nearest-neighbour search over all vertices of both
+    shapes (most of a subsampled ZoomOut's time), so it is recovered only where it is used (the ROI
+    transfer's paths, the pairwise stage's answers), and the consistent refinement (core.groupwise) starts
+    from the map on the samples.
     """
 
     def __init__(self):
@@ -77,16 +77,10 @@ class EdgeMaps:
     def __setitem__(self, key, p2p_ij: np.ndarray) -> None:
         self._dense[key] = p2p_ij
 
-    def add_functional(self, key, fm_ji, evecs_j, evecs_i, search_j=None, fm_ij=None, w_bij: float = 0.0) -> None:
-        """Edge i -> j as ZoomOut's last fm_ji (k, k) with the bases it maps (evecs_j (n_j, >=k), evecs_i
-        (n_i, >=k)), recovered by core.zoomout.final_vertex_map (with fm_ij (k, k) and w_bij: Bijective ZoomOut's
-        last step); search_j : j's search index or None."""
-        self._pending[key] = (fm_ji, fm_ij, w_bij, evecs_j, evecs_i, search_j)
-
     def add_sampled(self, key, fm_ji, evecs_j, evecs_i, samples_i, p2p_samples, search_j=None) -> None:
-        """Edge i -> j as in add_functional (fm_ji alone) and its vertex map on samples_i (s,): p2p_samples (s,)
-        vertex ids on j."""
-        self.add_functional(key, fm_ji, evecs_j, evecs_i, search_j)
+        """Edge i -> j as fm_ji (k, k) with the bases it maps (evecs_j (n_j, >=k), evecs_i (n_i, >=k)) and its
+        vertex map on samples_i (s,): p2p_samples (s,) vertex ids on j; search_j : j's search index or None."""
+        self._pending[key] = (fm_ji, evecs_j, evecs_i, search_j)
         self._sampled[key] = (samples_i, p2p_samples)
 
     def __contains__(self, key) -> bool:
@@ -101,7 +95,8 @@ class EdgeMaps:
     def __getitem__(self, key) -> np.ndarray:
         """(n_i,) the dense vertex map i -> j (recovered now if it was kept as a functional map)."""
         if key in self._pending:
-            self._dense[key] = _recovered(self._pending.pop(key), None)
+            fm_ji, evecs_j, evecs_i, search_j = self._pending.pop(key)
+            self._dense[key] = p2p_from_fm(fm_ji, evecs_j, evecs_i, search_1=search_j)
         return self._dense[key]
 
     def on(self, key, rows: np.ndarray) -> np.ndarray:
@@ -123,7 +118,8 @@ class EdgeMaps:
     def at(self, key, rows: np.ndarray) -> np.ndarray:
         """(r,) the vertex map i -> j at the vertices ``rows`` of i, without recovering it elsewhere."""
         if key in self._pending:
-            return _recovered(self._pending[key], rows)
+            fm_ji, evecs_j, evecs_i, search_j = self._pending[key]
+            return p2p_from_fm(fm_ji, evecs_j, evecs_i[rows], search_1=search_j)
         return self[key][rows]
 
     def renumbered(self, position: dict) -> EdgeMaps:
@@ -132,13 +128,6 @@ class EdgeMaps:
         for name in ("_dense", "_pending", "_sampled"):
             getattr(out, name).update(renumbered(getattr(self, name), position))
         return out
-
-
-def _recovered(pending: tuple, rows: np.ndarray | None) -> np.ndarray:
-    """A pending edge's vertex map at the vertices ``rows`` of i (None: every vertex)."""
-    fm_ji, fm_ij, w_bij, evecs_j, evecs_i, search_j = pending
-    return final_vertex_map(fm_ji, fm_ij, evecs_j, evecs_i if rows is None else evecs_i[rows], w_bij,
-                            search_j=search_j)
 
 
 def network_edges(n: int) -> list[tuple[int, int]]:
@@ -253,22 +242,14 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
                 else:
                     fm_to_ref[a] = pm.fm_ab
             initial[(a, b)], initial[(b, a)] = pm.initial_ab, pm.initial_ba
-            if pm.final_fms is None:
-                refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
-            else:
-                final_ab, final_ba = pm.final_fms
-                evecs_a, evecs_b = members[a].spectrum.evecs, members[b].spectrum.evecs
-                search_a, search_b = members[a].sampling.search, members[b].sampling.search
-                w_bij = settings.zoomout_bijective_final
-                refined.add_functional((a, b), final_ba, evecs_b, evecs_a, search_b, final_ab, w_bij)
-                refined.add_functional((b, a), final_ab, evecs_a, evecs_b, search_a, final_ba, w_bij)
+            refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
         done[0] += len(wave)
     return initial, refined, covered, info
 
 
 # the settings read after the pairwise stage: changing them keeps a cached edge valid
 _LATER_SETTINGS = ("cclb_", "lmh_", "roi_", "latent_", "cycle_weights", "partial_trust_tol", "sync_")
-_EDGE_CACHE_VERSION = "pairwise-edge-3"  # 2: the pair's diagnostics are kept; 3: full pairs as final_fms
+_EDGE_CACHE_VERSION = "pairwise-edge-2"  # 2: the pair's diagnostics are kept
 
 
 def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Settings, start, extra: tuple) -> str:
@@ -279,12 +260,9 @@ def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Setti
 
 def _pair_arrays(pm: PairMaps) -> dict:
     """What the collection keeps of a matched pair, as arrays for core.diskcache."""
-    arrays = {"initial_ab": pm.initial_ab, "initial_ba": pm.initial_ba, "fm_ab": pm.fm_ab,
-              "warnings": np.array(pm.warnings, dtype=str), "diagnostics": np.array(json.dumps(_plain(pm.diagnostics)))}
-    if pm.final_fms is None:
-        arrays["refined_ab"], arrays["refined_ba"] = pm.refined_ab, pm.refined_ba
-    else:
-        arrays["final_ab"], arrays["final_ba"] = pm.final_fms
+    arrays = {"initial_ab": pm.initial_ab, "initial_ba": pm.initial_ba, "refined_ab": pm.refined_ab,
+              "refined_ba": pm.refined_ba, "fm_ab": pm.fm_ab, "warnings": np.array(pm.warnings, dtype=str),
+              "diagnostics": np.array(json.dumps(_plain(pm.diagnostics)))}
     if pm.covered_b is not None:
         arrays["covered_b"] = pm.covered_b
     return arrays
@@ -303,11 +281,9 @@ def _plain(diagnostics: dict) -> dict:
 def _cached_pair(arrays: dict | None) -> PairMaps | None:
     if arrays is None:
         return None
-    final_fms = (arrays["final_ab"], arrays["final_ba"]) if "final_ab" in arrays else None
-    return PairMaps(arrays["initial_ab"], arrays["initial_ba"], arrays.get("refined_ab"), arrays.get("refined_ba"),
+    return PairMaps(arrays["initial_ab"], arrays["initial_ba"], arrays["refined_ab"], arrays["refined_ba"],
                     arrays["fm_ab"], reports=(), warnings=[str(w) for w in arrays["warnings"]],
-                    covered_b=arrays.get("covered_b"), diagnostics=json.loads(str(arrays["diagnostics"])),
-                    final_fms=final_fms)
+                    covered_b=arrays.get("covered_b"), diagnostics=json.loads(str(arrays["diagnostics"])))
 
 
 def _full_shape_task(prepared, settings: Settings) -> PreparedShape:
@@ -318,8 +294,7 @@ def _full_shape_task(prepared, settings: Settings) -> PreparedShape:
 def _full_pair_task(a: PreparedShape, b: PreparedShape, settings: Settings, start, both_orientations: bool
                     ) -> PairMaps | Failure:
     try:
-        # the refined maps are recovered where they are used (EdgeMaps)
-        return match_prepared(a, b, settings, fm_start=start, both_orientations=both_orientations, recover=False)
+        return match_prepared(a, b, settings, fm_start=start, both_orientations=both_orientations)
     except MATCH_ERRORS as exc:
         return Failure(str(exc))
 

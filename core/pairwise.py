@@ -22,7 +22,7 @@ from .recovery import SearchIndex, search_index
 from .sampling import farthest_point_sampling, sample_mass
 from .settings import Settings
 from .spectra import Spectrum
-from .zoomout import bijective_zoomout, final_vertex_map, zoomout
+from .zoomout import bijective_vertex_maps, bijective_zoomout, zoomout
 
 
 def shape_descriptors(spec: Spectrum, settings: Settings, landmarks: np.ndarray | None = None) -> np.ndarray:
@@ -165,7 +165,7 @@ def match_pair(
 
 def match_prepared(
     a: PreparedShape, b: PreparedShape, settings: Settings, fm_start: np.ndarray | None = None, landmarks=None,
-    both_orientations: bool = False, recover: bool = True,
+    both_orientations: bool = False,
 ) -> PairMaps:
     """match_pair on two prepared full shapes: fitted functional map, its vertex maps, refinement.
 
@@ -177,10 +177,6 @@ def match_prepared(
     image) needs the orientation-reversing map, which the orientation term otherwise rules out. Every map
     sends each landmark to its partner. both_orientations : try both without landmarks too (a pair of which one
     shape may be mirrored, e.g. matched to the reference with landmarks).
-    recover=False (no landmarks; ZoomOut refinement): the refined maps are left out (None) and ZoomOut's last
-    functional maps returned as final_fms instead, for a caller that recovers them only where it uses them
-    (core.zoomout.final_vertex_map; a collection's dense recovery of every edge was a third of its pairwise
-    stage at 50k vertices).
     """
     t = time.perf_counter()
     spec_a, spec_b = a.spectrum, b.spectrum
@@ -204,9 +200,7 @@ def match_prepared(
     timings = {"initial": time.perf_counter() - t}
 
     t = time.perf_counter()
-    lazy = not recover and landmarks is None and settings.refine != "bijective"
-    final_fms = zoomout_pair(initial_ab, initial_ba, fm_ab, a, b, settings) if lazy else None
-    refined_ab, refined_ba = (None, None) if lazy else refine_pair(initial_ab, initial_ba, fm_ab, a, b, settings)
+    refined_ab, refined_ba = refine_pair(initial_ab, initial_ba, fm_ab, a, b, settings)
     timings["zoomout"] = time.perf_counter() - t
     diagnostics = {}
     if landmarks is not None:
@@ -225,7 +219,6 @@ def match_prepared(
         reports=(a.report, b.report),
         timings=timings,
         diagnostics=diagnostics,
-        final_fms=final_fms,
     )
 
 
@@ -260,23 +253,17 @@ def refine_pair(
             search_1=a.search,
             search_2=b.search,
         )
-    final_ab, final_ba = zoomout_pair(p2p_ab, p2p_ba, fm_ab, a, b, settings)
+    # each direction queries the samples of the shape it maps from
     w_bij = settings.zoomout_bijective_final
-    return (final_vertex_map(final_ba, final_ab, spec_b.evecs, spec_a.evecs, w_bij, search_j=b.search),
-            final_vertex_map(final_ab, final_ba, spec_a.evecs, spec_b.evecs, w_bij, search_j=a.search))
-
-
-def zoomout_pair(
-    p2p_ab: np.ndarray, p2p_ba: np.ndarray, fm_ab: np.ndarray, a: PreparedShape, b: PreparedShape, settings: Settings
-) -> tuple[np.ndarray, np.ndarray]:
-    """ZoomOut's last functional maps (final_ab, final_ba) (k_final, k_final) in each direction from the fitted
-    fm_ab and its initial maps (refine_pair); each direction queries the samples of the shape it maps from, and the
-    dense vertex maps are left to core.zoomout.final_vertex_map (with both maps: Bijective ZoomOut's last step)."""
-    args = dict(k_final=settings.zoomout_k_final, step=settings.zoomout_step, dense_sizes=settings.zoomout_dense_sizes,
-                dense=None)
+    args = dict(k_final=k_final, step=settings.zoomout_step, dense_sizes=settings.zoomout_dense_sizes,
+                dense=None if w_bij else True)
     # the initial maps are the vertex maps of fm_ab and fm_ab^T: ZoomOut's first (dense) size starts from them
-    final_ab, _ = zoomout(fm_ab, a.spectrum.evecs, b.spectrum.evecs, b.spectrum.mass, samples_2=b.samples,
-                          weights_2=b.sample_weights, search_1=a.search, p2p_21=p2p_ba, **args)
-    final_ba, _ = zoomout(fm_ab.T, b.spectrum.evecs, a.spectrum.evecs, a.spectrum.mass, samples_2=a.samples,
-                          weights_2=a.sample_weights, search_1=b.search, p2p_21=p2p_ab, **args)
-    return final_ab, final_ba
+    final_ab, refined_ba = zoomout(fm_ab, spec_a.evecs, spec_b.evecs, spec_b.mass, samples_2=b.samples,
+                                   weights_2=b.sample_weights, search_1=a.search, p2p_21=p2p_ba, **args)
+    final_ba, refined_ab = zoomout(fm_ab.T, spec_b.evecs, spec_a.evecs, spec_a.mass, samples_2=a.samples,
+                                   weights_2=a.sample_weights, search_1=b.search, p2p_21=p2p_ab, **args)
+    if w_bij:
+        # both directions' last functional maps recover each vertex map (Bijective ZoomOut's last step)
+        return bijective_vertex_maps(final_ab, final_ba, spec_a.evecs[:, :k_final], spec_b.evecs[:, :k_final], w_bij,
+                                     search_1=a.search, search_2=b.search)
+    return refined_ab, refined_ba

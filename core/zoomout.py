@@ -183,21 +183,10 @@ def bijective_vertex_maps(
     """Vertex maps (p2p_12 (n1,), p2p_21 (n2,)) of fm_12 (k2, k1) and fm_21 (k1, k2), each from one query in
     the embedding [usual ZoomOut term, bijectivity term]; evecs_1 (n1, k1), evecs_2 (n2, k2); the shapes' search
     indices (core.recovery; None: exhaustive)."""
-    return (final_vertex_map(fm_21, fm_12, evecs_2, evecs_1, w_bij, search_j=search_2),
-            final_vertex_map(fm_12, fm_21, evecs_1, evecs_2, w_bij, search_j=search_1))
-
-
-def final_vertex_map(fm_ji: np.ndarray, fm_ij: np.ndarray | None, evecs_j: np.ndarray, evecs_i: np.ndarray,
-                     w_bij: float, *, search_j: SearchIndex | None = None) -> np.ndarray:
-    """(r,) the vertex map i -> j at the rows evecs_i (r, >= k_i) from ZoomOut's last functional maps fm_ji
-    (k_i, k_j) and fm_ij (k_j, k_i): the pull-back of fm_ji alone where w_bij is 0 or fm_ij None (p2p_from_fm),
-    else Bijective ZoomOut's with the bijectivity term weighted by w_bij. evecs_j (n_j, >= k_j); search_j : shape
-    j's search index (core.recovery; None: exhaustive)."""
-    if fm_ij is None or not w_bij:
-        return p2p_from_fm(fm_ji, evecs_j, evecs_i, search_1=search_j)
-    k_i, k_j = fm_ji.shape
-    phi_j = evecs_j[:, :k_j]
-    # the stacked embedding [Phi_j C_ji^T, sqrt(w) Phi_j C_ij] against queries [Phi_i, sqrt(w) Phi_i] is one search
+    # the stacked embedding [Phi_1 C_12^T, sqrt(w) Phi_1 C_21] against queries [Phi_2, sqrt(w) Phi_2] is one search
     # in k dimensions, not 2 k (core.nn.stacked_search): half the products of the final dense recovery
-    points, sq_norms = stacked_search([phi_j @ fm_ji.T, phi_j @ fm_ij], [1.0, w_bij])
-    return nearest_vertices(points, evecs_i[:, :k_i], search_j, sq_norms=sq_norms)
+    points_1, norms_1 = stacked_search([evecs_1 @ fm_12.T, evecs_1 @ fm_21], [1.0, w_bij])
+    points_2, norms_2 = stacked_search([evecs_2 @ fm_21.T, evecs_2 @ fm_12], [1.0, w_bij])
+    p2p_21 = nearest_vertices(points_1, evecs_2, search_1, sq_norms=norms_1)
+    p2p_12 = nearest_vertices(points_2, evecs_1, search_2, sq_norms=norms_2)
+    return p2p_12, p2p_21

@@ -47,21 +47,6 @@ def test_network_is_star_plus_chain_in_both_directions():
     assert (1, 3) not in edges
 
 
-def test_the_pairwise_maps_recovered_where_used_are_the_pairs_own_maps():
-    """A collection keeps its full pairs' refined maps as ZoomOut's last functional maps (core.network.EdgeMaps)
-    and recovers a dense map only where it is used: every vertex's image equals match_pair's on the same pair
-    (the reference's pairs start their fit from nothing, as match_pair does), ZoomOut on 1500 samples."""
-    coll = make_collection(3, 2500, seed=1)
-    shapes = [(s.vertices, s.faces) for s in coll.shapes]
-    settings = Settings(fit_k=30, zoomout_k_final=50)
-    res = refine_collection(shapes, roi_of(coll.shapes[0]), settings=settings, last_stage="pairwise")
-    for i in (1, 2):
-        pair = core.match_pair(shapes[i], shapes[0], settings=settings)
-        assert np.array_equal(res.vertex_map(i, 0, "pairwise"), pair.refined_ab)
-        assert np.array_equal(res.vertex_map(0, i, "pairwise"), pair.refined_ba)
-        assert np.array_equal(res.vertex_map(i, 0, "initial"), pair.initial_ab)
-
-
 def test_maps_have_the_documented_lengths_and_ranges_at_every_stage(collection, result):
     res, _ = result
     sizes = [len(s.vertices) for s in collection.shapes]
