@@ -20,6 +20,7 @@ import scipy.linalg as sla_dense
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
+from .spectra import _factor as symmetric_lu
 from .spectra import _fix_signs
 
 LMH_MODES = ("relative", "absolute")
@@ -100,8 +101,9 @@ def _check_inputs(stiffness, mass, evecs_global, roi, k_local, sigma, name):
 
 def _factor(L: sp.csr_matrix, mass: np.ndarray, u: np.ndarray, mu: float, sigma: float) -> sla.SuperLU:
     """LU of S_sigma = L + mu A diag(1-u) - sigma A (SPD for sigma < 0); it does not depend on eta."""
-    # COLAMD, not MMD_AT_PLUS_A: the latter has less fill but its ordering takes minutes at 20k vertices
-    return sla.splu(sp.csc_matrix(L + sp.diags(mass * (mu * (1.0 - u) - sigma))), permc_spec="COLAMD")
+    # SuperLU's symmetric mode (core.spectra): at 50k vertices half the fill of COLAMD, factor 0.64 -> 0.40 s and
+    # each solve 20 -> 7.5 ms, and the eigensolve is ~50 solves plus one with K right-hand sides
+    return symmetric_lu(L + sp.diags(mass * (mu * (1.0 - u) - sigma)))
 
 
 def _solve(L, mass, phi, u, k_local, mu, eta, sigma, lu) -> LocalHarmonics:
