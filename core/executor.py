@@ -12,7 +12,11 @@ to the caller. The core never imports Dask.
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextvars import ContextVar
 from dataclasses import dataclass
+
+# what tick() reports to while InProcess runs a task (None: outside tasks, or on a cluster's workers)
+_TICK: ContextVar[Callable[[str], None] | None] = ContextVar("roifmap_tick", default=None)
 
 
 @dataclass(frozen=True)
@@ -34,16 +38,33 @@ class Failure:
     reason: str
 
 
+def tick(message: str) -> None:
+    """A step inside a running task (a ZoomOut size, a phase of an eigensolve): reported as the task's progress,
+    "label: message", where the runner reports from inside its tasks (InProcess), ignored elsewhere (a cluster's
+    workers report as tasks finish). A task on a 200k-vertex mesh runs for tens of seconds; its steps keep the
+    progress moving (issue 12) and a cancel raised by the progress callback stops it there."""
+    report = _TICK.get()
+    if report is not None:
+        report(message)
+
+
 class InProcess:
     """Runs every task here, in order, before returning (refine_collection's default runner)."""
 
     def run(self, tasks: list[Task], report: Callable | None = None) -> list:
-        """The tasks' results, in order; report(done, total, label) before each task."""
+        """The tasks' results, in order; report(done, total, label) before each task and at each tick() in it."""
         out = []
         for count, task in enumerate(tasks):
-            if report is not None:
-                report(count, len(tasks), task.label)
-            out.append(task.fn(*task.args))
+            if report is None:
+                out.append(task.fn(*task.args))
+                continue
+            report(count, len(tasks), task.label)
+            token = _TICK.set(lambda message, count=count, label=task.label: report(count, len(tasks),
+                                                                                    f"{label}: {message}"))
+            try:
+                out.append(task.fn(*task.args))
+            finally:
+                _TICK.reset(token)
         return out
 
     def share(self, value, key: str):
@@ -54,4 +75,4 @@ class InProcess:
         return list(handles)
 
 
-__all__ = ["Failure", "InProcess", "Task"]
+__all__ = ["Failure", "InProcess", "Task", "tick"]

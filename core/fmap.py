@@ -17,6 +17,8 @@ import scipy.linalg
 import scipy.sparse as sp
 from scipy.optimize import fmin_l_bfgs_b
 
+from .executor import tick
+
 
 def face_gradient_operator(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
     """Per-face gradient of piecewise-linear functions.
@@ -108,6 +110,7 @@ def shape_operators(
     """
     coefs = (mass[:, None] * evecs).T @ descr
     mult = multiplicative_operators(descr, evecs, mass)
+    tick("multiplicative operators")
     orient = orientation_operators(vertices, faces, descr, evecs) if orientation else None
     return ShapeOperators(coefs, evals, mult, orient)
 

@@ -20,6 +20,7 @@ import scipy.linalg as sla_dense
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
+from .executor import tick
 from .spectra import _factor as symmetric_lu
 from .spectra import _fix_signs
 
@@ -258,6 +259,7 @@ def auto_localized_harmonics(
         while True:
             res = _solve(L, mass, phi, u, k_local, mu_rel * lam[-1], eta, sigma, lu)
             search.append((res.mu, res.eta, res.mean_roi_mass, res.ortho_residual))
+            tick(f"localized harmonics, solve {len(search)}: ROI mass {res.mean_roi_mass:.3f}")
             tried.append(res)
             if res.ortho_residual <= residual_target or len(search) >= max_solves:
                 break

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .descriptors import hks, normalize_l2, wks
+from .executor import tick
 from .fmap import FitWeights, ShapeOperators, fit_functional_map, shape_operators
 from .maps import p2p_from_fm
 from .mesh import MeshReport
@@ -121,6 +122,7 @@ def prepare_full_shape(
     samples (``sampling``, when the caller computed them already)."""
     k = settings.fit_k
     descr = shape_descriptors(spec, settings, landmarks)
+    tick("descriptors")
     ops = shape_operators(
         vertices, faces, spec.evals[:k], spec.evecs[:, :k], spec.mass, descr, orientation=settings.w_orient > 0
     )
@@ -195,8 +197,11 @@ def match_prepared(
     reverse = min(fits, key=lambda r: fits[r][0])
     fm_ab = fits[reverse][1]
     fm_ba = fm_ab.T  # near-isometric pairs: the inverse of an orthogonal map is its transpose
+    tick("functional map fitted")
     initial_ba = p2p_from_fm(fm_ab, spec_a.evecs, spec_b.evecs, search_1=a.search)
+    tick("initial map one way")
     initial_ab = p2p_from_fm(fm_ba, spec_b.evecs, spec_a.evecs, search_1=b.search)
+    tick("initial maps")
     timings = {"initial": time.perf_counter() - t}
 
     t = time.perf_counter()
@@ -263,6 +268,7 @@ def refine_pair(
     final_ba, refined_ab = zoomout(fm_ab.T, spec_b.evecs, spec_a.evecs, spec_a.mass, samples_2=a.samples,
                                    weights_2=a.sample_weights, search_1=b.search, p2p_21=p2p_ab, **args)
     if w_bij:
+        tick("ZoomOut done both ways")
         # both directions' last functional maps recover each vertex map (Bijective ZoomOut's last step)
         return bijective_vertex_maps(final_ab, final_ba, spec_a.evecs[:, :k_final], spec_b.evecs[:, :k_final], w_bij,
                                      search_1=a.search, search_2=b.search)

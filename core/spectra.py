@@ -26,6 +26,7 @@ import scipy.sparse.linalg as sla
 from scipy.sparse import csgraph
 
 from .diskcache import DEFAULT_MAX_BYTES, DiskCache
+from .executor import tick
 from .mesh import MeshError, validate_mesh
 
 LAPLACIANS = ("mesh", "point_cloud")
@@ -139,6 +140,7 @@ def _solve_eigs_coarse(L: sp.csr_matrix, mass: np.ndarray, vertices: np.ndarray,
     Galerkin eigenpairs (P^T L P, P^T A P), prolonged, one block inverse-iteration step with the full mesh's LU,
     and Rayleigh-Ritz on L and A; phi A-orthonormal."""
     P = coarse_space(L, vertices, faces, n_coarse)
+    tick(f"coarse space of {P.shape[1]} functions")
     L_c = sp.csc_matrix(P.T @ L @ P)
     M_c = sp.csc_matrix(P.T @ sp.diags(mass) @ P)
     m = min(int(COARSE_PAIRS * k) + 10, P.shape[1] - 1)
@@ -146,8 +148,10 @@ def _solve_eigs_coarse(L: sp.csr_matrix, mass: np.ndarray, vertices: np.ndarray,
     op = sla.LinearOperator(L_c.shape, matvec=lu_c.solve, dtype=np.float64)
     v0 = np.random.default_rng(0).standard_normal(P.shape[1])
     evals_c, Y = sla.eigsh(L_c, k=m, M=M_c, sigma=sigma, which="LM", OPinv=op, tol=1e-8, v0=v0)
+    tick(f"{m} coarse eigenpairs")
     # (L - sigma A)^-1 A X, each column rescaled by its coarse (lam - sigma) so that none dominates the Gram
     X = _factor(L - sigma * sp.diags(mass)).solve(np.asfortranarray(mass[:, None] * (P @ Y))) * (evals_c - sigma)
+    tick("refined on the full mesh")
     evals, Z = sla_dense.eigh(X.T @ (L @ X), X.T @ (mass[:, None] * X), subset_by_index=[0, k - 1])
     return evals, X @ Z
 
@@ -261,6 +265,7 @@ def compute_spectrum(
         _CACHE.move_to_end(key)
         return hit.truncated(k)
     L, mass = laplacian(V, F, laplacian_kind)
+    tick("Laplacian built")
     area = float(mass.sum())
     if not area > 0 or not np.all(mass > 0):
         raise MeshError(f"{name}: {int(np.sum(mass <= 0))} vertices have zero area (unreferenced or degenerate)")

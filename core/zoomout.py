@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .executor import tick
 from .maps import fm_from_p2p, fm_from_p2p_weighted, p2p_from_fm
 from .nn import nearest_neighbors, stacked_search
 from .recovery import SearchIndex, nearest_vertices
@@ -103,6 +104,7 @@ def zoomout_schedule(
             if step or p2p_21 is None:
                 p2p_21 = p2p_from_fm(fm_12, evecs_1, evecs_2, search_1=search_1)
             fm_12 = fm_from_p2p(p2p_21, evecs_1[:, :k1], evecs_2[:, :k2], mass_2)
+        tick(f"ZoomOut size {k1}")
     if dense is None:
         return fm_12, None
     if sub and not dense:

@@ -135,6 +135,42 @@ def test_cancel_from_the_progress_callback_stops_the_run(collection):
     assert seen[-1].startswith("pairwise")
 
 
+def test_a_tasks_ticks_report_as_its_progress_in_process_and_nowhere_else():
+    """core.executor.tick inside a task run by InProcess reports "label: message" at the task's count; without a
+    report, or outside any task, it does nothing."""
+    from core.executor import InProcess, Task, tick
+
+    def work(x):
+        tick("half")
+        tick("done")
+        return 2 * x
+
+    calls = []
+    tasks = [Task(work, (1,), "a", "task a"), Task(work, (2,), "b", "task b")]
+    assert InProcess().run(tasks, lambda done, total, label: calls.append((done, total, label))) == [2, 4]
+    assert calls == [(0, 2, "task a"), (0, 2, "task a: half"), (0, 2, "task a: done"),
+                     (1, 2, "task b"), (1, 2, "task b: half"), (1, 2, "task b: done")]
+    tick("outside any task")
+    assert InProcess().run(tasks) == [2, 4] and len(calls) == 6
+
+
+def test_cancel_at_a_step_inside_a_pair_stops_the_run_there(collection):
+    """The pairwise stage reports each ZoomOut size of a pair (core.executor.tick), and a Cancelled raised there
+    stops the run before the pair's task ends."""
+    shapes = [(s.vertices, s.faces) for s in collection.shapes[:3]]
+    seen = []
+
+    def cancel_in_zoomout(fraction, message):
+        seen.append(message)
+        if "ZoomOut size" in message:
+            raise Cancelled
+
+    with pytest.raises(Cancelled):
+        refine_collection(shapes, roi_of(collection.shapes[0]), settings=FAST, progress=cancel_in_zoomout)
+    assert seen[-1].startswith("pairwise maps") and seen[-1].endswith(f"ZoomOut size {FAST.fit_k + FAST.zoomout_step}")
+    assert any(m.endswith("functional map fitted") for m in seen)
+
+
 @pytest.fixture(scope="module")
 def permuted_copies():
     """A reference and three vertex-permuted, rigidly moved copies: exact truth by construction."""

@@ -1,0 +1,176 @@
+"""Bench (issue 12): accuracy and time at scan resolutions, against the same collection unsubdivided.
+
+The TOSCA cats of `tosca_5k` and each shared PFARM subject, their meshes midpoint-subdivided (each edge split at
+its midpoint, each triangle into four) until every subdivided mesh has at least 25k vertices: the cats all of
+them (5k -> 80k), a PFARM subject its cuts (933-9969 -> 25k-100k; the SMPL reference keeps its 6890 vertices).
+The original vertices come first and keep their positions, so the `.vts` and `.map` truth still indexes them.
+Each collection is refined twice in one run with default Settings(), unsubdivided and subdivided, the ROI the
+one bench/collection.py uses (a ball of the same share of the reference's area around the same vertex).
+
+Scores, on the truth rows only (every `--every`-th), geodesic on one reference mesh for both runs (the subdivided
+one where the reference is subdivided: the unsubdivided run's images are its original vertices), / sqrt(area):
+all-vertex and ROI errors (truth rows whose reference vertex lies in the unsubdivided ROI) of the pairwise,
+groupwise and roi stages, mean over instances.
+Targets: the subdivided run's errors <= 1.05 x the unsubdivided run's (each stage, all and ROI); a subdivided
+PFARM subject refined (spectra and the roi stage's maps included) in < 2 min. Printed, not asserted.
+
+    .venv/bin/python bench/subdivided.py [--only cats|pfarm-13-2|pfarm-SPRING0028] [--every 4] [--json out.json]
+"""
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO_ROOT))
+
+from bench.collection import load_cats, load_pfarm, run_ours  # noqa: E402
+from core.evaluate import normalization_scale, pointwise_geodesic_error  # noqa: E402
+from core.synthetic import ball_roi_faces  # noqa: E402
+
+MIN_VERTICES = 25_000
+ERROR_RATIO_TARGET = 1.05
+PFARM_SECONDS_TARGET = 120.0
+STAGES = ("pairwise", "groupwise", "roi")
+COLLECTIONS = ("cats", "pfarm-13-2", "pfarm-SPRING0028")
+
+
+def midpoint_subdivide(vertices, faces):
+    """(vertices (N + E, 3), faces (4 F, 3)): every edge split at its midpoint (new vertex N + e for the e-th
+    unique edge), every triangle into four with its winding kept; vertices[:N] are the input's."""
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    halfedges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    edges, edge_of = np.unique(np.sort(halfedges, axis=1), axis=0, return_inverse=True)
+    mid = (n + edge_of.reshape(-1, 3)).astype(np.int64)  # the midpoints of edges (0 1), (1 2), (2 0)
+    a, b, c = faces.T
+    m01, m12, m20 = mid.T
+    new_faces = np.concatenate([np.stack(f, axis=1) for f in ((a, m01, m20), (m01, b, m12), (m20, m12, c),
+                                                                (m01, m12, m20))])
+    new_vertices = np.vstack([vertices, 0.5 * (vertices[edges[:, 0]] + vertices[edges[:, 1]])])
+    return new_vertices, new_faces
+
+
+def subdivided(shape):
+    """shape subdivided until it has at least MIN_VERTICES vertices (unchanged if it has); (shape, times)."""
+    (vertices, faces), times = shape, 0
+    while len(vertices) < MIN_VERTICES:
+        vertices, faces = midpoint_subdivide(vertices, faces)
+        times += 1
+    return (vertices, faces), times
+
+
+def score(col, result, scoring_reference, roi_rows, every, method):
+    """{stage: {"all", "roi"}}: mean over instances of the geodesic error on scoring_reference (V, F) / sqrt(area)
+    of vertex_map(i, 0, stage) at the truth rows; roi_rows (N_0,) bool: the reference vertices whose rows count
+    as ROI rows."""
+    V0, F0 = scoring_reference
+    sqrt_area = normalization_scale(V0, F0, "sqrt_area")
+    instances = [i for i in range(1, len(col.shapes)) if i not in result.failed]
+    out = {}
+    for stage in STAGES:
+        alls, rois = [], []
+        for i in instances:
+            rows_i, truth_0 = (r[::every] for r in col.truth(i))
+            dist = pointwise_geodesic_error(V0, F0, result.vertex_map(i, 0, stage=stage)[rows_i], truth_0,
+                                            normalize=None, method=method) / sqrt_area
+            alls.append(float(dist.mean()))
+            inside = roi_rows[truth_0]
+            if inside.any():
+                rois.append(float(dist[inside].mean()))
+        out[stage] = {"all": float(np.mean(alls)), "roi": float(np.mean(rois)) if rois else None}
+    return out
+
+
+def run(col, every, method):
+    """Both runs of one collection; its JSON record."""
+    load_start = os.getloadavg()
+    V0, F0 = col.shapes[0]
+    roi_faces = ball_roi_faces(V0, F0, col.roi_center, col.roi_area)
+    roi_rows = np.zeros(len(V0), dtype=bool)
+    roi_rows[F0[roi_faces].ravel()] = True
+    fine, times = zip(*(subdivided(s) if (i > 0 or not col.partial) else (s, 0) for i, s in enumerate(col.shapes)),
+                      strict=True)
+    scoring_reference = fine[0]
+    print(f"\n== {col.key}: {len(col.shapes)} shapes; subdivided {', '.join(f'{len(s[0])}' for s in fine)} vertices "
+          f"(from {', '.join(str(len(s[0])) for s in col.shapes)}); scored on the reference of "
+          f"{len(scoring_reference[0])} vertices, every {every}-th truth row", flush=True)
+    original = col.shapes
+    record = {"shapes": col.names, "subdivisions": list(times), "load_start": load_start,
+              "vertices": {"unsubdivided": [len(s[0]) for s in col.shapes], "subdivided": [len(s[0]) for s in fine]}}
+    for name, shapes in (("unsubdivided", col.shapes), ("subdivided", list(fine))):
+        col.shapes = shapes
+        V, F = shapes[0]
+        result, wall = run_ours(col, ball_roi_faces(V, F, col.roi_center, col.roi_area), col.settings)
+        errors = score(col, result, scoring_reference, roi_rows, every, method)
+        timings = {k: float(v) for k, v in result.diagnostics["timings"].items()}
+        failed = {col.names[i]: reason for i, reason in result.failed.items()}
+        record[name] = {"wall": wall, "timings": timings, "errors": errors, "failed": failed}
+        print(f"{name}: {wall:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + ")", flush=True)
+        for shape, reason in failed.items():
+            print(f"  not refined: {shape}: {reason}", flush=True)
+    col.shapes = original
+    record["load_end"] = os.getloadavg()
+    targets = {}
+    for stage in STAGES:
+        for column in ("all", "roi"):
+            coarse, fine_error = (record[run_name]["errors"][stage][column] for run_name in
+                                  ("unsubdivided", "subdivided"))
+            if coarse is None or fine_error is None:
+                continue
+            targets[f"{stage}_{column}"] = {"ratio": fine_error / coarse,
+                                            "pass": bool(fine_error <= ERROR_RATIO_TARGET * coarse)}
+    if col.partial:
+        wall = record["subdivided"]["wall"]
+        targets["time"] = {"seconds": wall, "pass": bool(wall < PFARM_SECONDS_TARGET)}
+    record["targets"] = targets
+    verdict = {True: "PASS", False: "FAIL"}
+    print(f"{col.key}: errors / sqrt(area), unsubdivided -> subdivided (ratio)")
+    for stage in STAGES:
+        cells = []
+        for column in ("all", "roi"):
+            coarse, fine_error = (record[r]["errors"][stage][column] for r in ("unsubdivided", "subdivided"))
+            cells.append(f"{column} {coarse:.4f} -> {fine_error:.4f}" if coarse is not None and fine_error is not None
+                         else f"{column} -")
+        print(f"  {stage:<10}" + "   ".join(cells))
+    for key, t in targets.items():
+        if key == "time":
+            print(f"target {col.key}: subdivided run {t['seconds']:.0f} s < {PFARM_SECONDS_TARGET:.0f} s : "
+                  f"{verdict[t['pass']]}")
+        else:
+            print(f"target {col.key}: {key} subdivided / unsubdivided = {t['ratio']:.3f} <= {ERROR_RATIO_TARGET} : "
+                  f"{verdict[t['pass']]}")
+    load = record["load_end"]
+    print(f"load average at start / end: {' '.join(f'{x:.2f}' for x in load_start)} / "
+          f"{' '.join(f'{x:.2f}' for x in load)}", flush=True)
+    return record
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=REPO_ROOT.parent / "shared" / "data")
+    parser.add_argument("--only", choices=COLLECTIONS, action="append")
+    parser.add_argument("--every", type=int, default=4, help="score every n-th truth row")
+    parser.add_argument("--geodesic", choices=("graph", "heat"), default="graph")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    loaders = {"cats": lambda: load_cats(args.data, 11), "pfarm-13-2": lambda: load_pfarm(args.data, "13-2"),
+               "pfarm-SPRING0028": lambda: load_pfarm(args.data, "SPRING0028")}
+    records = {}
+    for key in args.only or COLLECTIONS:
+        col = loaders[key]()
+        if col is None:
+            print(f"skipped: {key} not found in {args.data} (pass --data to point at the shared data)")
+            continue
+        records[key] = run(col, args.every, args.geodesic)
+    if args.json:
+        args.json.write_text(json.dumps(records, indent=1))
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
