@@ -67,23 +67,29 @@ def subdivided(shape):
 def score(col, result, scoring_reference, roi_rows, every, method):
     """{stage: {"all", "roi"}}: mean over instances of the geodesic error on scoring_reference (V, F) / sqrt(area)
     of vertex_map(i, 0, stage) at the truth rows; roi_rows (N_0,) bool: the reference vertices whose rows count
-    as ROI rows."""
+    as ROI rows. Every (truth, image) pair of every stage goes to the geodesic solver at once, so that each truth
+    vertex is solved once (its row cache holds 400 rows of an 80k-vertex mesh)."""
     V0, F0 = scoring_reference
     sqrt_area = normalization_scale(V0, F0, "sqrt_area")
     instances = [i for i in range(1, len(col.shapes)) if i not in result.failed]
-    out = {}
+    keys, truths, images = [], [], []
     for stage in STAGES:
-        alls, rois = [], []
         for i in instances:
             rows_i, truth_0 = (r[::every] for r in col.truth(i))
-            dist = pointwise_geodesic_error(V0, F0, result.vertex_map(i, 0, stage=stage)[rows_i], truth_0,
-                                            normalize=None, method=method) / sqrt_area
-            alls.append(float(dist.mean()))
-            inside = roi_rows[truth_0]
-            if inside.any():
-                rois.append(float(dist[inside].mean()))
-        out[stage] = {"all": float(np.mean(alls)), "roi": float(np.mean(rois)) if rois else None}
-    return out
+            keys.append((stage, i, len(truth_0)))
+            truths.append(truth_0)
+            images.append(result.vertex_map(i, 0, stage=stage)[rows_i])
+    dist = pointwise_geodesic_error(V0, F0, np.concatenate(images), np.concatenate(truths), normalize=None,
+                                    method=method) / sqrt_area
+    out = {stage: {"all": [], "roi": []} for stage in STAGES}
+    start = 0
+    for (stage, _, m), truth_0 in zip(keys, truths, strict=True):
+        d, inside = dist[start : start + m], roi_rows[truth_0]
+        start += m
+        out[stage]["all"].append(float(d.mean()))
+        if inside.any():
+            out[stage]["roi"].append(float(d[inside].mean()))
+    return {stage: {c: float(np.mean(v)) if v else None for c, v in columns.items()} for stage, columns in out.items()}
 
 
 def run(col, every, method):

@@ -52,7 +52,7 @@ def stacked_search(blocks: list, weights: list) -> tuple[np.ndarray, np.ndarray]
     """The search that compares points [a_1, ..., a_b] (blocks of (n, d) each) with queries [q, ..., q] (one query
     (m, d) repeated), block t weighted by weights[t] >= 0, in d dimensions instead of b d.
 
-    Returns (points (n, d), sq_norms (n,)) for _brute_force / core.recovery.nearest_vertices: since
+    Returns (points (n, d), sq_norms (n,)) for nearest_neighbors or core.recovery.nearest_vertices: since
     sum_t w_t |a_t - q|^2 = sum_t w_t |a_t|^2 - 2 q . sum_t w_t a_t + |q|^2 sum_t w_t, and the last term is the
     same for every point, the nearest point is the one minimising sq_norms - 2 q . points.
     """
