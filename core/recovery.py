@@ -87,9 +87,11 @@ def _cell_level(vertices: np.ndarray, ends: np.ndarray, samples: np.ndarray) -> 
     cell[samples] = np.arange(c)  # a sample owns its own cell even where two samples coincide
     order = np.argsort(cell, kind="stable")
     members = sp.csr_matrix((np.ones(n, dtype=np.int8), (cell[order], np.arange(n))), shape=(c, n))
-    # cells are adjacent when a mesh edge joins them; each cell neighbours itself
+    # cells are adjacent when a mesh edge joins them; each cell neighbours itself. The entries count the edges
+    # (duplicates are summed): int32, since a cell of a few hundred vertices holds over 256 edges (in int8 the count
+    # wrapped to zero or below and the coarse levels lost neighbours, even a cell's own vertices)
     a, b = cell[ends[:, 0]], cell[ends[:, 1]]
-    adjacency = sp.csr_matrix((np.ones(len(a) + c, dtype=np.int8), (np.r_[a, np.arange(c)], np.r_[b, np.arange(c)])),
+    adjacency = sp.csr_matrix((np.ones(len(a) + c, dtype=np.int32), (np.r_[a, np.arange(c)], np.r_[b, np.arange(c)])),
                               shape=(c, c))
     adjacency = ((adjacency + adjacency.T) > 0).astype(np.int32)
     reach = adjacency

@@ -14,7 +14,8 @@ from core.maps import fm_from_p2p
 from core.nn import nearest_neighbors, stacked_search
 from core.pairmaps import prepare_shape
 from core.pairwise import shape_sampling
-from core.recovery import nearest_vertices, search_index
+from core.recovery import NEAR_RINGS, nearest_vertices, search_index
+from core.sampling import farthest_point_sampling
 from core.settings import Settings
 from core.synthetic import make_pair
 
@@ -96,6 +97,32 @@ def test_every_vertex_lies_in_one_cell_of_each_level_and_in_its_neighbourhood(pa
         owner = np.repeat(np.arange(len(level.samples)), np.diff(level.near_indptr))
         pairs = set(zip(owner.tolist(), level.order[level.near_indices].tolist(), strict=True))
         assert all((c, v) in pairs for v, c in enumerate(level.cell.tolist()))
+
+
+def test_a_cells_neighbourhood_is_every_vertex_within_two_rings_of_cells_even_for_large_cells(pair):
+    """Levels of 256 and 64 cells on 20k vertices (the coarser ~310 vertices, ~1900 edge ends per cell): each cell's
+    neighbourhood is exactly the vertices of the cells within NEAR_RINGS steps of it, two cells adjacent when a mesh
+    edge joins them, computed here with sets (the edge counts once overflowed int8 and emptied neighbourhoods)."""
+    a = pair["a"]
+    n = len(a.vertices)
+    samples = farthest_point_sampling(a.vertices, 256, seed=0)
+    index = search_index(a.vertices, a.faces, samples)
+    assert [len(level.samples) for level in index.levels] == [256, 64]
+    ends = a.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    for level in index.levels:
+        c = len(level.samples)
+        neighbours = [{x} for x in range(c)]
+        for u, v in zip(level.cell[ends[:, 0]].tolist(), level.cell[ends[:, 1]].tolist(), strict=True):
+            neighbours[u].add(v)
+            neighbours[v].add(u)
+        within = [set(s) for s in neighbours]
+        for _ in range(NEAR_RINGS - 1):
+            within = [set().union(*(neighbours[y] for y in w)) for w in within]
+        for x in range(c):
+            expected = np.flatnonzero(np.isin(level.cell, list(within[x])))
+            got = np.sort(level.order[level.near_indices[level.near_indptr[x] : level.near_indptr[x + 1]]])
+            assert np.array_equal(got, expected), f"cell {x} of {c}"
+        assert len(level.cell) == n
 
 
 @given(st.integers(1, 3), st.lists(st.floats(0.0, 4.0), min_size=3, max_size=3), st.integers(0, 2**16))
