@@ -173,9 +173,10 @@ def main(argv=None):
             print(f"skipped: {key} not found in {args.data} (pass --data to point at the shared data)")
             continue
         records[key] = run(col, args.every, args.geodesic)
-    if args.json:
-        args.json.write_text(json.dumps(records, indent=1))
-        print(f"wrote {args.json}")
+        if args.json:  # after each collection: a subdivided partial run can take long enough to be stopped
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(records, indent=1))
+            print(f"wrote {args.json}", flush=True)
 
 
 if __name__ == "__main__":
