@@ -18,6 +18,7 @@ PFARM subject refined (spectra and the roi stage's maps included) in < 2 min. Pr
 """
 
 import argparse
+import copy
 import json
 import os
 import sys
@@ -105,21 +106,21 @@ def run(col, every, method):
     print(f"\n== {col.key}: {len(col.shapes)} shapes; subdivided {', '.join(f'{len(s[0])}' for s in fine)} vertices "
           f"(from {', '.join(str(len(s[0])) for s in col.shapes)}); scored on the reference of "
           f"{len(scoring_reference[0])} vertices, every {every}-th truth row", flush=True)
-    original = col.shapes
     record = {"shapes": col.names, "subdivisions": list(times), "load_start": load_start,
               "vertices": {"unsubdivided": [len(s[0]) for s in col.shapes], "subdivided": [len(s[0]) for s in fine]}}
     for name, shapes in (("unsubdivided", col.shapes), ("subdivided", list(fine))):
-        col.shapes = shapes
+        # the same collection (names, truth, ROI rule, settings) on these meshes
+        variant = copy.copy(col)
+        variant.shapes = shapes
         V, F = shapes[0]
-        result, wall = run_ours(col, ball_roi_faces(V, F, col.roi_center, col.roi_area), col.settings)
-        errors = score(col, result, scoring_reference, roi_rows, every, method)
+        result, wall = run_ours(variant, ball_roi_faces(V, F, col.roi_center, col.roi_area), col.settings)
+        errors = score(variant, result, scoring_reference, roi_rows, every, method)
         timings = {k: float(v) for k, v in result.diagnostics["timings"].items()}
         failed = {col.names[i]: reason for i, reason in result.failed.items()}
         record[name] = {"wall": wall, "timings": timings, "errors": errors, "failed": failed}
         print(f"{name}: {wall:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + ")", flush=True)
         for shape, reason in failed.items():
             print(f"  not refined: {shape}: {reason}", flush=True)
-    col.shapes = original
     record["load_end"] = os.getloadavg()
     targets = {}
     for stage in STAGES:

@@ -55,12 +55,13 @@ class InProcess:
         """The tasks' results, in order; report(done, total, label) before each task and at each tick() in it."""
         out = []
         for count, task in enumerate(tasks):
-            if report is None:
-                out.append(task.fn(*task.args))
-                continue
-            report(count, len(tasks), task.label)
-            token = _TICK.set(lambda message, count=count, label=task.label: report(count, len(tasks),
-                                                                                    f"{label}: {message}"))
+            if report is not None:
+                report(count, len(tasks), task.label)
+
+            def step(message, count=count, label=task.label):
+                report(count, len(tasks), f"{label}: {message}")
+
+            token = _TICK.set(None if report is None else step)
             try:
                 out.append(task.fn(*task.args))
             finally:
