@@ -42,7 +42,7 @@ from .pairmaps import PairMaps, maps_to_user, prepare_shape
 from .partial_landmarks import reflected, steer_part
 from .sampling import farthest_point_sampling
 from .settings import Settings
-from .shot import shot, vertex_normals
+from .shot import SurfaceShot, describe, descriptor_map, shot, surface_support, vertex_areas, vertex_normals
 from .spectra import Spectrum
 from .zoomout import bijective_step, zoomout_schedule
 
@@ -277,7 +277,8 @@ class ScaleEstimate:
     similarity fit gives) in the order tried; inlier_fraction and consistent (its fitted scale agrees with it)
     of the chosen one; samples (n,): the part samples the RANSACs ran on; motion: (R, t, inliers) of that
     RANSAC on the samples divided by ``scale`` (None when the scale is not exactly a candidate tried);
-    descriptors: the part's SHOT at ``scale`` on every vertex when the search computed it (the unit guess), else None.
+    descriptors: the part's SHOT at ``scale`` (core.shot.describe) when the search computed it (the unit guess),
+    else None.
     """
 
     scale: float
@@ -287,7 +288,7 @@ class ScaleEstimate:
     consistent: bool
     samples: np.ndarray
     motion: tuple[np.ndarray, np.ndarray, np.ndarray] | None
-    descriptors: np.ndarray | None = None
+    descriptors: SurfaceShot | None = None
 
 
 def median_edge(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -308,7 +309,7 @@ def estimate_part_scale(
     faces_m: np.ndarray,
     vertices_n: np.ndarray,
     faces_n: np.ndarray,
-    descr_n: np.ndarray,
+    descr_n: SurfaceShot,
     *,
     area_m: float,
     area_n: float,
@@ -322,6 +323,7 @@ def estimate_part_scale(
     Candidates, in order: the same unit (unless below :func:`scale_bounds`), unit conversions (mm, cm, m, inch,
     foot) and the ratio of median edge lengths (a scan cut from a copy of the reference keeps its sampling), these
     only inside the bounds.
+    The samples are farthest points among the part's SHOT support vertices (core.shot.surface_support).
     A candidate c is scored on the part's samples divided by c: SHOT (radius in N's units, as ``descr_n``) ->
     nearest descriptors of N -> ``ransac_rigid`` (inlier distance ``tol``) -> a similarity refitted on its
     inliers (core.align.refine_similarity), whose scale says what c should have been. A guess whose fit agrees
@@ -332,7 +334,10 @@ def estimate_part_scale(
     (most inliers) gives its scale (fitted, but for a unit). ``consistent`` False: none agrees (match_partial then
     raises PartialMatchError). Settings.partial_scale > 0 skips all this.
     """
-    samples = farthest_point_sampling(vertices_m, settings.partial_align_samples, seed=settings.seed)
+    max_neighbors = settings.shot_max_neighbors
+    support = surface_support(vertices_m, vertex_areas(vertices_m, faces_m), radius, max_neighbors)
+    picks = farthest_point_sampling(vertices_m[support.ids], settings.partial_align_samples, seed=settings.seed)
+    samples = support.ids[picks]
     if settings.partial_scale > 0:
         return ScaleEstimate(float(settings.partial_scale), "given", [], float("nan"), True, samples, None, None)
     lo, hi = scale_bounds(area_m, area_n, settings.partial_scale_min_area)
@@ -341,13 +346,15 @@ def estimate_part_scale(
 
     def evaluate(c: float, source: str) -> dict:
         X = vertices_m[samples] / c
-        if source == "unit":  # the likeliest guess: every vertex's descriptor, which match_partial needs anyway
-            full = shot(vertices_m, faces_m, radius=radius, n_bins=settings.shot_bins, name=name)
-            descr = full[samples]
+        if source == "unit":  # the likeliest guess: the whole support's descriptors, which match_partial needs anyway
+            full = SurfaceShot(support, shot(vertices_m, faces_m, radius=radius, n_bins=settings.shot_bins,
+                                             query=support.ids, max_neighbors=max_neighbors, name=name))
+            descr = full.values[picks]
         else:
             full = None
-            descr = shot(vertices_m / c, faces_m, radius=radius, n_bins=settings.shot_bins, query=samples, name=name)
-        Y = vertices_n[descriptor_nn_map(descr, descr_n)]
+            descr = shot(vertices_m / c, faces_m, radius=radius, n_bins=settings.shot_bins, query=samples,
+                         max_neighbors=max_neighbors, name=name)
+        Y = vertices_n[descr_n.ids[descriptor_nn_map(descr, descr_n.values)]]
         R, t, inliers = ransac_rigid(X, Y, tol, seed=settings.seed)
         sigma, _, _, _ = refine_similarity(X, Y, R, t, tol)
         fraction = float(inliers.mean())
@@ -602,7 +609,8 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b"), landmarks=None,
     t = time.perf_counter()
     radius = settings.shot_radius_rel * spec_b.scale
     tol = settings.partial_align_tol * spec_b.scale
-    descr_b = shot(Vb, Fb, radius=radius, n_bins=settings.shot_bins, name=names[1])
+    describe_settings = {"radius": radius, "n_bins": settings.shot_bins, "max_neighbors": settings.shot_max_neighbors}
+    descr_b = describe(Vb, Fb, **describe_settings, name=names[1])
     t_scale = time.perf_counter()
     est = estimate_part_scale(
         Va, Fa, Vb, Fb, descr_b, area_m=spec_a.scale**2, area_n=spec_b.scale**2, radius=radius, tol=tol,
@@ -621,13 +629,14 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b"), landmarks=None,
         spec_a = dataclasses.replace(spec_a, scale=spec_a.scale / est.scale)
     descr_a = est.descriptors
     if descr_a is None:
-        descr_a = shot(Va, Fa, radius=radius, n_bins=settings.shot_bins, name=names[0])
-    descr_nn = descriptor_nn_map(descr_a, descr_b)
+        descr_a = describe(Va, Fa, **describe_settings, name=names[0])
+    descr_nn = descriptor_map(descr_a, descr_b)
     steered = None
     if landmarks is not None:
         lm_a, lm_b = clean_a.from_user[landmarks[0]], clean_b.from_user[landmarks[1]]
-        steered = steer_part(Va, Fa, descr_a, descr_nn, Vb, descr_b, est.samples, (lm_a, lm_b), radius=radius,
-                             tol=tol, unit=spec_b.scale, settings=settings, name=names[0])
+        steered = steer_part(Va, Fa, descr_a, descr_nn, Vb, descr_b, est.samples, (lm_a, lm_b), tol=tol,
+                             unit=spec_b.scale, settings=settings, describe_settings=describe_settings,
+                             name=names[0])
         Va, Fa, descr_a, descr_nn = steered.vertices, steered.faces, steered.descriptors, steered.descr_nn
     timings["descriptors"] = time.perf_counter() - t - timings["scale"]
 
@@ -661,8 +670,8 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b"), landmarks=None,
             spec_b.evecs,
             spec_b.mass,
             Vb * unit,
-            descr_a,
-            descr_b,
+            descr_a.dense(),
+            descr_b.dense(),
             settings=settings.fspm,
             p2p_nn=descr_nn,
         )

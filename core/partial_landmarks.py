@@ -18,9 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .align import ransac_with_landmarks
-from .fspm import descriptor_nn_map
 from .settings import Settings
-from .shot import shot
+from .shot import SurfaceShot, describe, descriptor_map
 
 # x -> -x; any reflection serves, the rigid motion found afterwards supplies the rest
 REFLECTION = np.array([-1.0, 1.0, 1.0])
@@ -41,7 +40,7 @@ class SteeredPart:
     """The part in the orientation its landmarks choose, ready for core.partial's chain.
 
     reversing: the part was reflected (vertices, faces: the copy to match, in the full shape's units);
-    descriptors (N_M, q): its SHOT; descr_nn (N_M,): their nearest descriptors on the full shape;
+    descriptors: its SHOT (core.shot.describe); descr_nn (N_M,): their nearest descriptors on the full shape;
     motion: (R (3, 3), t (3,), inliers (s,) bool) of the landmark-steered RANSAC on the samples' matches;
     inliers: the share of the samples' matches that motion carries, per orientation tried; carried: the landmarks it
     carries within LANDMARK_TOL, per orientation tried.
@@ -50,7 +49,7 @@ class SteeredPart:
     reversing: bool
     vertices: np.ndarray
     faces: np.ndarray
-    descriptors: np.ndarray
+    descriptors: SurfaceShot
     descr_nn: np.ndarray
     motion: tuple[np.ndarray, np.ndarray, np.ndarray]
     inliers: dict[str, float]
@@ -60,34 +59,34 @@ class SteeredPart:
 def steer_part(
     vertices_m: np.ndarray,
     faces_m: np.ndarray,
-    descr_m: np.ndarray,
+    descr_m: SurfaceShot,
     descr_nn_m: np.ndarray,
     vertices_n: np.ndarray,
-    descr_n: np.ndarray,
+    descr_n: SurfaceShot,
     samples: np.ndarray,
     landmarks: tuple[np.ndarray, np.ndarray],
     *,
-    radius: float,
     tol: float,
     unit: float,
     settings: Settings,
+    describe_settings: dict,
     name: str = "part",
 ) -> SteeredPart:
     """The part M (vertices_m (N_M, 3) in N's units, faces_m, its SHOT descr_m and their nearest descriptors on N,
     descr_nn_m (N_M,)) as it is or reflected, whichever its landmarks agree with, against the full shape N
-    (vertices_n, its SHOT descr_n (N_N, q)).
+    (vertices_n, its SHOT descr_n).
 
     landmarks: ((l,) vertex ids on M, (l,) their partners on N), clean ids. samples (s,): the part vertices whose
     SHOT matches feed RANSAC (inlier distance ``tol``; a landmark is carried within LANDMARK_TOL * ``unit``, unit =
-    sqrt(area of N)); the reflected part's SHOT uses ``radius``, as descr_m.
+    sqrt(area of N)); the reflected part is described (core.shot.describe) with ``describe_settings``, as descr_m.
     """
     lm_m, lm_n = landmarks
     tried = {}
     for reversing in (False, True):
         V, F = reflected(vertices_m, faces_m) if reversing else (vertices_m, faces_m)
         if reversing:
-            descr = shot(V, F, radius=radius, n_bins=settings.shot_bins, name=name)
-            nn = descriptor_nn_map(descr, descr_n)
+            descr = describe(V, F, **describe_settings, name=name)
+            nn = descriptor_map(descr, descr_n)
         else:
             descr, nn = descr_m, descr_nn_m
         *motion, carried = ransac_with_landmarks(V[samples], vertices_n[nn[samples]], V[lm_m], vertices_n[lm_n],

@@ -100,6 +100,11 @@ class Settings:
         another pose than the template's); 0 turns it off.
       shot_radius_rel: SHOT support radius as a fraction of sqrt(area of the full shape), used on both.
       shot_bins: SHOT cosine bins (paper: 16, i.e. 512 dimensions).
+      shot_max_neighbors: a mesh whose SHOT ball holds more vertices than this on average (a scan of scan
+        density: 85k vertices over half a body, ~7000) is described at and from one vertex per cell of a grid of
+        that density (core.shot.surface_support), each carrying its cell's area, so the cost follows the area,
+        not the vertex count; every vertex takes its cell's descriptor. Every shared PFARM cut holds <= 576.
+        0: every vertex.
       fspm: FSPM parameters (core.fspm.FSPMSettings, paper values).
       inversion_fill: "random" (paper) or "nearest": how the full -> part inversion fills unhit vertices.
       partial_k_full: final full-shape basis size of Bidirectional Partial ZoomOut (paper: 60).
@@ -225,6 +230,7 @@ class Settings:
     partial_geodesic_anchors: int = 60
     shot_radius_rel: float = 0.12
     shot_bins: int = 16
+    shot_max_neighbors: int = 600
     fspm: FSPMSettings = field(default_factory=FSPMSettings)
     inversion_fill: str = "random"
     partial_k_full: int = 60
@@ -291,7 +297,8 @@ class Settings:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("partial_geodesic_anchors", "zoomout_dense_sizes", "spectrum_budget", "search_budget"):
+        for name in ("partial_geodesic_anchors", "zoomout_dense_sizes", "spectrum_budget", "search_budget",
+                     "shot_max_neighbors"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Settings.{name} must be >= 0, got {getattr(self, name)}")
         if not (np.isfinite(self.partial_trust_tol) and self.partial_trust_tol >= 0):

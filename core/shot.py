@@ -17,16 +17,25 @@ Layout of a descriptor row: index ((azimuth * 2 + elevation) * 2 + shell) * n_bi
 azimuth 0..7 counter-clockwise from -pi about z, elevation 0 the z > 0 half, shell 0 the inner one and
 cos_bin 0 at cos = -1. Rows have unit Euclidean norm; a vertex with fewer than `min_neighbors` neighbours
 (other than itself) gets a zero row.
+
+Cost follows the ball's neighbour count, which grows with the mesh's density (a scan of 85k vertices holds
+~7000 per ball). A mesh denser than ``max_neighbors`` per ball is described from a :class:`Support`: one vertex
+per cell of a grid sized to that density, carrying its cell's area, so that the histograms integrate the
+same surface; :func:`describe` then computes descriptors at those support vertices only (bounded by the
+density and the area, not by the vertex count) and every vertex reads its cell's.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .mesh import MeshError, face_areas, validate_mesh
+from .nn import nearest_neighbors
 
 N_AZIMUTH = 8
 N_ELEVATION = 2
@@ -78,6 +87,71 @@ def _check_counts(n_bins, min_neighbors, name: str) -> None:
         raise MeshError(f"{name}: SHOT n_bins must be an integer >= 2, got {n_bins!r}")
     if not isinstance(min_neighbors, (int, np.integer)) or min_neighbors < 0:
         raise MeshError(f"{name}: SHOT min_neighbors must be a non-negative integer, got {min_neighbors!r}")
+
+
+class Support(NamedTuple):
+    """The neighbours SHOT's balls gather: every vertex, or one vertex per cell of a grid on a dense mesh.
+
+    ids (S,): the support vertices; area (S,): the surface each carries (its cell's vertex areas: they sum to the
+    mesh's area); owner (N,): index into ids of every vertex's support vertex (its cell's)."""
+
+    ids: np.ndarray
+    area: np.ndarray
+    owner: np.ndarray
+
+
+def surface_support(vertices: np.ndarray, area: np.ndarray, radius: float, max_neighbors: int | None) -> Support:
+    """The Support of a mesh (vertices (N, 3), vertex areas (N,)) for balls of ``radius``: every vertex while the
+    mean ball holds at most ``max_neighbors`` of them (N pi r^2 / area; None or 0: always), else the first vertex
+    (lowest id) of each occupied cell of a cubic grid whose cells hold about that density."""
+    n = len(vertices)
+    total = float(area.sum())
+    ball = math.pi * radius * radius
+    if not max_neighbors or n * ball / total <= max_neighbors:
+        ids = np.arange(n)
+        return Support(ids, area, ids)
+    wanted = max_neighbors * total / ball
+    cell = math.sqrt(total / wanted)
+    for _ in range(4):
+        keys = np.floor(vertices / cell).astype(np.int64)
+        _, first, owner = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        # a surface crosses more cells than its area counts in cell areas (obliquely, curved): widen by the excess
+        if len(first) <= 1.1 * wanted:
+            break
+        cell *= math.sqrt(len(first) / wanted)
+    # np.unique sorts the cells; the support in vertex order keeps it independent of the grid's orientation
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    owner = rank[owner.reshape(-1)]
+    return Support(first[order], np.bincount(owner, weights=area, minlength=len(first)), owner)
+
+
+@dataclass(frozen=True)
+class SurfaceShot:
+    """SHOT of a mesh at its support vertices (:func:`describe`).
+
+    support : the Support they were computed at and from; values : (S, 32 n_bins) the descriptors of
+    support.ids; every vertex's descriptor is its support vertex's (``dense()``)."""
+
+    support: Support
+    values: np.ndarray
+
+    @property
+    def ids(self) -> np.ndarray:
+        return self.support.ids
+
+    def dense(self) -> np.ndarray:
+        """(N, 32 n_bins): every vertex's descriptor (a copy per vertex only where the support is a sample)."""
+        if len(self.support.ids) == len(self.support.owner):
+            return self.values
+        return self.values[self.support.owner]
+
+
+def descriptor_map(part: SurfaceShot, full: SurfaceShot) -> np.ndarray:
+    """(N_part,) for every vertex of one mesh, the vertex of the other whose descriptor is nearest its own
+    (Euclidean; each side's support vertices stand for their cells)."""
+    return full.ids[nearest_neighbors(full.values, part.values)][part.support.owner]
 
 
 class _Pairs(NamedTuple):
@@ -174,6 +248,7 @@ def shot(
     min_neighbors: int = 10,
     normals=None,
     query=None,
+    max_neighbors: int | None = None,
     name: str = "shape",
 ) -> np.ndarray:
     """SHOT descriptor of every vertex, (N, 32 * n_bins) float64, rows of unit norm (or zero).
@@ -189,7 +264,38 @@ def shot(
               every cosine depend on them, so they must be consistently oriented.
     query : optional (Q,) vertex ids: describe only those (their neighbours are still every vertex), returning
             (Q, 32 * n_bins) rows equal to those rows of the full result (a scale search describes samples only)
+    max_neighbors : a mesh whose mean ball holds more vertices is seen through its :func:`surface_support`
+                    (None: every vertex, however dense)
     """
+    prepared = _prepare(vertices, faces, radius_rel, radius, n_bins, min_neighbors, normals, name)
+    vertices, normals, area, radius = prepared
+    ids = np.arange(len(vertices)) if query is None else np.asarray(query, dtype=np.int64).reshape(-1)
+    if len(ids) and (ids.min() < 0 or ids.max() >= len(vertices)):
+        raise MeshError(f"{name}: SHOT query ids must lie in [0, {len(vertices)})")
+    support = surface_support(vertices, area, radius, max_neighbors)
+    return _describe(vertices, normals, support, ids, radius, n_bins, min_neighbors)
+
+
+def describe(
+    vertices,
+    faces,
+    *,
+    radius: float,
+    n_bins: int = 16,
+    min_neighbors: int = 10,
+    max_neighbors: int | None = None,
+    name: str = "shape",
+) -> SurfaceShot:
+    """SHOT at the support vertices of a mesh (every vertex unless it is denser than ``max_neighbors`` per ball,
+    see :func:`surface_support`), seen from that support: cost ~ (support size) x max_neighbors, not N^2.
+    Arguments as :func:`shot`."""
+    vertices, normals, area, radius = _prepare(vertices, faces, 1.0, radius, n_bins, min_neighbors, None, name)
+    support = surface_support(vertices, area, radius, max_neighbors)
+    return SurfaceShot(support, _describe(vertices, normals, support, support.ids, radius, n_bins, min_neighbors))
+
+
+def _prepare(vertices, faces, radius_rel, radius, n_bins, min_neighbors, normals, name):
+    """Validated (vertices (N, 3), unit normals (N, 3), vertex areas (N,), absolute radius)."""
     vertices, faces = validate_mesh(vertices, faces, name)
     radius_rel = _positive(radius_rel, "radius_rel", name)
     if radius is not None:
@@ -203,10 +309,14 @@ def shot(
         raise MeshError(f"{name}: the surface has zero area, SHOT has no support radius")
     if radius is None:
         radius = radius_rel * np.sqrt(total_area)
-    ids = np.arange(n) if query is None else np.asarray(query, dtype=np.int64).reshape(-1)
-    if len(ids) and (ids.min() < 0 or ids.max() >= n):
-        raise MeshError(f"{name}: SHOT query ids must lie in [0, {n})")
-    tree = cKDTree(vertices)
+    return vertices, normals, area, float(radius)
+
+
+def _describe(vertices, normals, support: Support, ids, radius: float, n_bins: int, min_neighbors: int) -> np.ndarray:
+    """(Q, 32 n_bins) SHOT of the vertices ``ids`` (Q,), their balls gathering the support vertices."""
+    points = vertices[support.ids]
+    support_normals = normals[support.ids]
+    tree = cKDTree(points)
     # chunks of consecutive query vertices holding at most _PAIR_BUDGET pairs (or one vertex)
     counts = tree.query_ball_point(vertices[ids], radius, return_length=True, workers=-1)
     cumulative = np.concatenate([[0], np.cumsum(counts)])
@@ -220,8 +330,9 @@ def shot(
         found = found[found["v"] > 0]
         rows, cols = found["i"].astype(np.int64), found["j"].astype(np.int64)
         # np.take gathers rows several times faster than fancy indexing on numpy 1.26
-        delta = np.take(vertices, cols, axis=0) - np.take(vertices, ids[start + rows], axis=0)
-        pairs = _Pairs(rows, delta, found["v"], np.take(area, cols), np.take(normals, cols, axis=0), stop - start)
+        delta = np.take(points, cols, axis=0) - np.take(vertices, ids[start + rows], axis=0)
+        pairs = _Pairs(rows, delta, found["v"], np.take(support.area, cols), np.take(support_normals, cols, axis=0),
+                       stop - start)
         hist = _histograms(pairs, _local_frames(pairs, radius), radius, n_bins)
         norm = np.linalg.norm(hist, axis=1)
         keep = (np.bincount(rows, minlength=pairs.n_rows) >= min_neighbors) & (norm > 0)

@@ -30,13 +30,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .align import icp_rigid, rigid_fit
-from .shot import vertex_normals
+from .shot import vertex_areas, vertex_normals
 
 TRUST_FIELD_K = 20  # part eigenfunctions spanning the smooth deformation that tests a pairwise image
 SYNC_ITERATIONS = 10  # closest-point / joint least-squares rounds
 OVERLAP_REACH = 3.0  # placements within this many reference edge lengths meet (where an overlap is looked for)
-OVERLAP_TOL = 0.5  # an overlap match lies within this many mean edge lengths of the other part after the ICP
-MIN_OVERLAP = 30  # fewer matched vertices than this: no overlap term for that pair
+# the overlap's figures are in the reference's mean edge length (its spacing), not the scans' own: a scan of
+# 16x the vertices (subdivided PFARM cuts) then meets the others where it did, on as much surface
+OVERLAP_TOL = 0.5  # an overlap match lies within this many reference spacings of the other part after the ICP
+MIN_OVERLAP = 25  # less matched surface than this many squared reference spacings: no overlap term for that pair
 OVERLAP_ICP_POINTS = 2000  # vertices of the overlap the rigid ICP between two scans runs on, at most
 TRIM = 2.5  # closest points farther than TRIM x their median are dropped (a part only overlaps where it has one)
 MIN_COS = 0.3  # and those whose normals disagree
@@ -46,14 +48,14 @@ MIN_COS = 0.3  # and those whose normals disagree
 class Placed:
     """One shape of the joint placement: ``aligned`` (n, 3) its vertices after the rigid motion (reference frame and
     units), ``basis`` (n, k) its displacement functions, ``mass`` (n,), ``normals`` (n, 3) rotated, ``vertices``
-    (n, 3) in the reference's units (the overlap ICP works on them), ``edge`` its mean edge length there."""
+    (n, 3) in the reference's units (the overlap ICP works on them), ``area`` (n,) its vertex areas there."""
 
     aligned: np.ndarray
     basis: np.ndarray
     mass: np.ndarray
     normals: np.ndarray
     vertices: np.ndarray
-    edge: float
+    area: np.ndarray
 
 
 def mean_edge(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -97,7 +99,7 @@ def prepare_placement(part, images: np.ndarray, image_normals: np.ndarray, scale
     if np.median(np.einsum("ij,ij->i", normals, image_normals)) < 0:
         normals = -normals
     return Placed(X @ rotation.T + translation, part.spectrum.evecs[:, :k], part.spectrum.mass, normals, X,
-                  mean_edge(X, part.faces))
+                  vertex_areas(X, part.faces))
 
 
 def orthogonal_fit(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -122,13 +124,14 @@ def overlap_matches(start_a: np.ndarray, start_b: np.ndarray, a: Placed, b: Plac
 
     start_a (n_a, 3), start_b (n_b, 3): the parts' placements on the reference; spacing: the reference's mean edge
     length. Where the placements meet (within OVERLAP_REACH spacings), part a is carried onto part b by a rigid
-    ICP of their own vertices; then each vertex of a landing within OVERLAP_TOL of b's mean edge length of a vertex
-    of b is matched to it. Two scans of one subject in one session coincide there; scans in other poses match
-    where they are locally rigid.
+    ICP of their own vertices; then each vertex of a landing within OVERLAP_TOL spacings of a vertex of b is
+    matched to it. Two scans of one subject in one session coincide there; scans in other poses match where they
+    are locally rigid. Either surface covering less than MIN_OVERLAP squared spacings: no overlap.
     """
+    min_area = MIN_OVERLAP * spacing * spacing
     dist, near_b = cKDTree(start_b).query(start_a, workers=-1)
     near = np.flatnonzero(dist <= OVERLAP_REACH * spacing)
-    if len(near) < MIN_OVERLAP:
+    if a.area[near].sum() < min_area:
         return None
     tree_b = cKDTree(b.vertices)
     # a rigid motion needs few points: the ICP's cost stays bounded on scans of 200k vertices
@@ -137,8 +140,8 @@ def overlap_matches(start_a: np.ndarray, start_b: np.ndarray, a: Placed, b: Plac
     rotation, translation = icp_rigid(a.vertices[icp], tree_b, b.vertices, rotation, translation)
     # every vertex of a, not only where the placements meet: where one of them slid, they do not
     dist, match = tree_b.query(a.vertices @ rotation.T + translation, workers=-1)
-    rows = np.flatnonzero(dist <= OVERLAP_TOL * b.edge)
-    return (rows, match[rows]) if len(rows) >= MIN_OVERLAP else None
+    rows = np.flatnonzero(dist <= OVERLAP_TOL * spacing)
+    return (rows, match[rows]) if a.area[rows].sum() >= min_area else None
 
 
 def joint_placement(shapes: list[Placed], starts: list[np.ndarray], reference_vertices: np.ndarray,

@@ -632,3 +632,19 @@ def ball_roi_faces(vertices: np.ndarray, faces: np.ndarray, center_vertex: int, 
     area = face_areas(V, F)[order]
     n_faces = int(np.searchsorted(np.cumsum(area), area_fraction * area.sum())) + 1
     return np.sort(order[: min(n_faces, len(F))]).astype(np.int64)
+
+
+def midpoint_subdivide(vertices, faces):
+    """(vertices (N + E, 3), faces (4 F, 3)): every edge split at its midpoint (new vertex N + e for the e-th
+    unique edge), every triangle into four with its winding kept; vertices[:N] are the input's."""
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    halfedges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    edges, edge_of = np.unique(np.sort(halfedges, axis=1), axis=0, return_inverse=True)
+    mid = (n + edge_of.reshape(-1, 3)).astype(np.int64)  # the midpoints of edges (0 1), (1 2), (2 0)
+    a, b, c = faces.T
+    m01, m12, m20 = mid.T
+    new_faces = np.concatenate([np.stack(f, axis=1) for f in ((a, m01, m20), (m01, b, m12), (m20, m12, c),
+                                                                (m01, m12, m20))])
+    new_vertices = np.vstack([vertices, 0.5 * (vertices[edges[:, 0]] + vertices[edges[:, 1]])])
+    return new_vertices, new_faces

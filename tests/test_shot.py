@@ -9,8 +9,8 @@ from scipy.spatial.transform import Rotation
 import core.shot as shot_module
 from core.mesh import MeshError
 from core.nn import nearest_neighbors
-from core.shot import N_VOLUMES, shot, vertex_areas
-from core.synthetic import cut_by_plane, make_pair, make_shape
+from core.shot import N_VOLUMES, describe, descriptor_map, shot, surface_support, vertex_areas
+from core.synthetic import cut_by_plane, make_pair, make_shape, midpoint_subdivide
 
 
 @pytest.fixture(scope="module")
@@ -108,6 +108,64 @@ def test_nearest_descriptor_across_remeshings_lands_near_the_truth():
     scale_b = np.sqrt(vertex_areas(shape_b.vertices, shape_b.faces).sum())
     error = np.linalg.norm(shape_b.vertices[match_ab] - shape_b.vertices[truth_ab], axis=1) / scale_b
     assert np.mean(error < 0.1) >= 0.75
+
+
+def test_a_dense_meshs_support_follows_its_area_not_its_vertex_count(creature):
+    """The creature's own density (68 vertices per ball) is under the bound: every vertex supports. Subdivided
+    once (272 per ball) and twice (1090), the support holds about the bound's density whatever the vertex
+    count, carries the whole area, and every support vertex stands for its own cell, which lies around it."""
+    area = vertex_areas(creature.vertices, creature.faces)
+    radius = 0.12 * np.sqrt(area.sum())
+    own = surface_support(creature.vertices, area, radius, 150)
+    assert np.array_equal(own.ids, np.arange(len(creature.vertices))) and np.array_equal(own.area, area)
+    wanted = 150 * area.sum() / (np.pi * radius**2)
+    once = midpoint_subdivide(creature.vertices, creature.faces)
+    sizes = []
+    for vertices, faces in (once, midpoint_subdivide(*once)):
+        dense_area = vertex_areas(vertices, faces)
+        support = surface_support(vertices, dense_area, radius, 150)
+        sizes.append(len(support.ids))
+        assert len(support.ids) <= 1.1 * wanted
+        assert support.area.sum() == pytest.approx(dense_area.sum())
+        assert np.array_equal(support.owner[support.ids], np.arange(len(support.ids)))
+        reach = np.linalg.norm(vertices - vertices[support.ids[support.owner]], axis=1)
+        assert reach.max() <= 2 * np.sqrt(area.sum() / wanted)
+    assert abs(sizes[1] - sizes[0]) <= 0.1 * sizes[0]
+
+
+def test_support_descriptors_agree_with_the_dense_computation_they_replace(creature):
+    """A mesh under the bound is described exactly as shot() does; a twice-subdivided one (24k vertices, a
+    support of 6.6k at 300 per ball) agrees at the support vertices with SHOT over every vertex (median
+    cosine measured 0.985; the dense mesh against the creature itself: 0.937)."""
+    radius = 0.12 * np.sqrt(vertex_areas(creature.vertices, creature.faces).sum())
+    exact = describe(creature.vertices, creature.faces, radius=radius, max_neighbors=300)
+    np.testing.assert_array_equal(exact.values, shot(creature.vertices, creature.faces))
+    np.testing.assert_array_equal(exact.dense(), exact.values)
+    vertices, faces = midpoint_subdivide(*midpoint_subdivide(creature.vertices, creature.faces))
+    sparse = describe(vertices, faces, radius=radius, max_neighbors=300)
+    assert len(sparse.ids) < 0.35 * len(vertices)
+    dense = shot(vertices, faces, radius=radius, query=sparse.ids)
+    cosine = np.einsum("ij,ij->i", dense, sparse.values)
+    assert np.median(cosine) >= 0.97
+
+
+def test_nearest_descriptor_on_a_dense_remeshing_lands_as_near_as_on_the_mesh_itself():
+    """b of test_nearest_descriptor_across_remeshings... subdivided twice (48k vertices) and described from its
+    bounded support (300 per ball: 14 % of its vertices): its nearest descriptors land within 0.1 sqrt(area) of
+    the truth as often as on b itself (measured 0.884 against 0.876; SHOT on every dense vertex: 0.902, 60x the
+    time)."""
+    shape_a, shape_b, truth_ab, _ = make_pair(2000, 3000, seed=0, deform=0.0)
+    scale_b = np.sqrt(vertex_areas(shape_b.vertices, shape_b.faces).sum())
+    descr_a = describe(shape_a.vertices, shape_a.faces,
+                       radius=0.12 * np.sqrt(vertex_areas(shape_a.vertices, shape_a.faces).sum()))
+    hits = []
+    for vertices, faces, bound in ((shape_b.vertices, shape_b.faces, None),
+                                   (*midpoint_subdivide(*midpoint_subdivide(shape_b.vertices, shape_b.faces)), 300)):
+        descr_b = describe(vertices, faces, radius=0.12 * scale_b, max_neighbors=bound)
+        match_ab = descriptor_map(descr_a, descr_b)
+        hits.append(np.mean(np.linalg.norm(vertices[match_ab] - vertices[truth_ab], axis=1) / scale_b < 0.1))
+    assert len(descr_b.ids) < 0.2 * len(vertices)
+    assert hits[1] >= hits[0] - 0.02
 
 
 def test_a_part_keeps_the_descriptors_of_its_interior(creature):

@@ -12,9 +12,10 @@ from core import Settings, refine_collection
 from core.evaluate import mean_geodesic_error
 from core.mesh import inspect_mesh
 from core.network import Member
+from core.shot import vertex_areas, vertex_normals
 from core.spectra import compute_spectrum
-from core.synchronize import orthogonal_fit, synchronized_stages
-from core.synthetic import ball_roi_faces, cut_by_plane, make_collection, make_shape
+from core.synchronize import Placed, mean_edge, orthogonal_fit, overlap_matches, synchronized_stages
+from core.synthetic import ball_roi_faces, cut_by_plane, make_collection, make_shape, midpoint_subdivide
 
 FAST = Settings(fit_k=30, zoomout_k_final=40, lmh_k=10, lmh_m=6)
 
@@ -98,6 +99,34 @@ def test_overlapping_scans_bring_back_a_scan_whose_map_slid(cut_scans):
     together = error(Settings())
     assert slid > 0.02, slid  # the slide is several edges long
     assert together < 0.4 * alone, (slid, alone, together)  # measured 0.010 against 0.043
+
+
+def _placed(vertices, faces):
+    """What overlap_matches reads of a scan already placed in the reference's frame (no displacement basis)."""
+    n = len(vertices)
+    return Placed(vertices, np.zeros((n, 1)), np.full(n, 1.0 / n), vertex_normals(vertices, faces), vertices,
+                  vertex_areas(vertices, faces))
+
+
+def test_two_scans_overlap_on_as_much_surface_whatever_their_densities(cut_scans):
+    """Two pieces of the reference that share a band of it, in place: their overlap covers the same surface
+    unsubdivided as with one subdivided twice and the other once (16x and 4x the vertices); counted in the
+    scans' own edges and vertices it shrank with the density (0.5 of the denser scan's edge misses the vertices
+    between the other's)."""
+    ref, _ = cut_scans
+    V, F = ref.vertices, ref.faces
+    x = V[:, 0]
+    a = cut_by_plane(V, F, np.array([1.0, 0.0, 0.0]), float(x.min() + 0.6 * np.ptp(x)))[:2]
+    b = cut_by_plane(V, F, np.array([-1.0, 0.0, 0.0]), float(-(x.min() + 0.4 * np.ptp(x))))[:2]
+    spacing = mean_edge(V, F)
+    areas = []
+    for scan_a, scan_b in ((a, b), (midpoint_subdivide(*midpoint_subdivide(*a)), midpoint_subdivide(*b))):
+        placed_a, placed_b = _placed(*scan_a), _placed(*scan_b)
+        rows, _ = overlap_matches(scan_a[0], scan_b[0], placed_a, placed_b, spacing)
+        areas.append(placed_a.area[rows].sum())
+    band = vertex_areas(V, F)[(x >= x.min() + 0.4 * np.ptp(x)) & (x <= x.min() + 0.6 * np.ptp(x))].sum()
+    assert areas[0] >= 0.8 * band
+    assert areas[1] == pytest.approx(areas[0], rel=0.1)
 
 
 def test_generated_partial_collection_moves_images_by_one_ring_and_the_roi_stage_beats_pairwise():
