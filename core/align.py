@@ -270,6 +270,13 @@ def consistent_anchors(dist_m: np.ndarray, dist_n: np.ndarray, tol: float) -> np
     return keep
 
 
+def heat_solvers(vertices_m, faces_m, vertices_n, faces_n) -> tuple:
+    """potpourri3d heat-method distance solvers of two meshes (each factorizes its mesh's operators once: on a scan
+    of 85k vertices ~1.5 s, so a pair's geodesic correction and confidence share them)."""
+    return (pp3d.MeshHeatMethodDistanceSolver(vertices_m, faces_m),
+            pp3d.MeshHeatMethodDistanceSolver(vertices_n, faces_n))
+
+
 def geodesic_correction(
     p2p_mn: np.ndarray,
     confident: np.ndarray,
@@ -283,6 +290,7 @@ def geodesic_correction(
     anchor_tol: float = 0.03,
     mismatch_tol: float = 0.1,
     seed: int = 0,
+    solvers: tuple | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Re-match the part vertices whose map disagrees with the geodesic distances to trusted anchors.
 
@@ -292,14 +300,14 @@ def geodesic_correction(
     shape, divided by ``unit`` (sqrt of the full shape's area), give each vertex an embedding. Candidates are
     filtered by :func:`consistent_anchors` (``anchor_tol``); a part vertex whose embedding is farther than
     ``mismatch_tol`` (RMS over anchors) from its image's gets the full vertex nearest in the embedding.
-    Returns (p2p_mn (N_M,), info: anchors kept, fraction re-matched).
+    solvers: (part, full) potpourri3d heat-method solvers of these meshes, when the caller holds them (built here
+    otherwise). Returns (p2p_mn (N_M,), info: anchors kept, fraction re-matched).
     """
     pool = np.flatnonzero(confident)
     if len(pool) < 4:
         return p2p_mn, {"anchors": 0, "rematched": 0.0}
     cand = pool[farthest_point_sampling(vertices_m[pool], min(n_anchors, len(pool)), seed=seed)]
-    solver_m = pp3d.MeshHeatMethodDistanceSolver(vertices_m, faces_m)
-    solver_n = pp3d.MeshHeatMethodDistanceSolver(vertices_n, faces_n)
+    solver_m, solver_n = solvers or heat_solvers(vertices_m, faces_m, vertices_n, faces_n)
     geo_m = np.stack([solver_m.compute_distance(int(v)) for v in cand], axis=1) / unit
     geo_n = np.stack([solver_n.compute_distance(int(v)) for v in p2p_mn[cand]], axis=1) / unit
     keep = consistent_anchors(geo_m[cand], geo_n[p2p_mn[cand]], anchor_tol)

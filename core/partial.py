@@ -31,10 +31,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import potpourri3d as pp3d
 from scipy.spatial import cKDTree
 
-from .align import deform_part, geodesic_correction, icp_rigid, ransac_rigid, refine_similarity
+from .align import deform_part, geodesic_correction, heat_solvers, icp_rigid, ransac_rigid, refine_similarity
 from .fspm import descriptor_nn_map, estimate_rank, fspm, spectrum_in_full_units
 from .maps import fm_from_p2p, invert_p2p
 from .mesh import clean_mesh, face_areas, p2p_from_user
@@ -183,6 +182,7 @@ def extrinsic_refinement(
     seed: int = 0,
     samples: np.ndarray | None = None,
     motion: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    solvers: tuple | None = None,
 ) -> ExtrinsicRefinement:
     """Refine a part -> full map extrinsically (core.align): RANSAC rigid motion from putative matches,
     trimmed ICP, spectral deformation of the part, nearest vertices, then the geodesic correction
@@ -194,7 +194,8 @@ def extrinsic_refinement(
     tol: RANSAC inlier distance in the vertices' units. Part and full shape must share one length unit (a part
     in another unit is divided by its estimated scale first: match_partial). samples: the part's samples (default
     ``n_samples`` farthest points); motion: (R, t, inliers) of a RANSAC already run on those samples' matches
-    (the scale search's), which is then not run again.
+    (the scale search's), which is then not run again; solvers: the meshes' heat-method solvers
+    (core.align.heat_solvers) for the geodesic correction.
     """
     if samples is None:
         samples = farthest_point_sampling(vertices_m, n_samples, seed=seed)
@@ -225,7 +226,8 @@ def extrinsic_refinement(
     if n_anchors > 0:
         confident = (dist <= np.median(dist)) & (np.einsum("ij,ij->i", normals_m @ R.T, normals_n[p2p_mn]) > 0.5)
         p2p_mn, info = geodesic_correction(
-            p2p_mn, confident, vertices_m, faces_m, vertices_n, faces_n, unit=unit, n_anchors=n_anchors, seed=seed
+            p2p_mn, confident, vertices_m, faces_m, vertices_n, faces_n, unit=unit, n_anchors=n_anchors, seed=seed,
+            solvers=solvers,
         )
         # the part moved onto its (corrected) images by the smooth field of the last deformation step
         aligned = vertices_m @ R.T + t
@@ -414,6 +416,7 @@ def map_confidence(
     n_samples: int = 40,
     tol: float = 0.25,
     seed: int = 0,
+    solvers: tuple | None = None,
 ) -> dict:
     """A data-free confidence of a part -> full vertex map p2p_mn (N_M,) (ids on N), clean meshes M and N.
 
@@ -423,13 +426,13 @@ def map_confidence(
     |d_N - s d_M| / (s d_M + 10 % of their median) is at most ``tol``; a cut rarely shortens a part's geodesics
     much, a wrong map (another object, a mirrored or misplaced match) breaks them. Returns {"confidence": share of
     consistent samples in [0, 1], "geodesic_scale": s (N units per M unit), "distortion": median of the samples'
-    deviations, "samples": count}.
+    deviations, "samples": count}. solvers: (M's, N's) heat-method solvers (core.align.heat_solvers) when the
+    caller holds them.
     """
     k = min(int(n_samples), len(vertices_m))
     samples = farthest_point_sampling(vertices_m, k, seed=seed)
     images = np.asarray(p2p_mn)[samples]
-    solver_m = pp3d.MeshHeatMethodDistanceSolver(vertices_m, faces_m)
-    solver_n = pp3d.MeshHeatMethodDistanceSolver(vertices_n, faces_n)
+    solver_m, solver_n = solvers or heat_solvers(vertices_m, faces_m, vertices_n, faces_n)
     geo_m = np.stack([solver_m.compute_distance(int(v))[samples] for v in samples])
     geo_n = np.stack([solver_n.compute_distance(int(v))[images] for v in images])
     valid = ~np.eye(k, dtype=bool) & np.isfinite(geo_m) & np.isfinite(geo_n) & (geo_m > 0)
@@ -688,12 +691,15 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b"), landmarks=None,
 
     t = time.perf_counter()
     rank = part_rank(spec_a, spec_b, settings.partial_k_full)
+    correction = settings.partial_refine == "extrinsic" and settings.partial_geodesic_anchors > 0
+    # the correction and the confidence both measure geodesics on the same meshes: one factorization each
+    solvers = heat_solvers(Va, Fa, Vb, Fb) if correction and settings.partial_confidence_samples > 0 else None
     if settings.partial_refine == "extrinsic":
         matches = [initial_ab] if settings.partial_init == "descriptor" else [initial_ab, descr_nn]
         reuse = settings.partial_init == "descriptor" and est.motion is not None
         motion = steered.motion if steered is not None else est.motion if reuse else None
         ext = extrinsic_with_settings(matches, (Va, Fa), (Vb, Fb), spec_a, spec_b, settings, samples=est.samples,
-                                      motion=motion)
+                                      motion=motion, solvers=solvers)
         refined_ab, refined_ba = ext.p2p_mn, ext.p2p_nm
         k_a = max(min(rank, spec_a.k), 1)
         fm_ab = fm_from_p2p(refined_ba, spec_a.evecs[:, :k_a], spec_b.evecs[:, : settings.partial_k_full], spec_b.mass)
@@ -734,7 +740,7 @@ def match_partial(a, b, *, settings: Settings, names=("a", "b"), landmarks=None,
     if settings.partial_confidence_samples > 0:
         t = time.perf_counter()
         confidence = map_confidence(Va, Fa, Vb, Fb, refined_ab, n_samples=settings.partial_confidence_samples,
-                                    tol=settings.partial_confidence_tol, seed=settings.seed)
+                                    tol=settings.partial_confidence_tol, seed=settings.seed, solvers=solvers)
         verdict, reason = confidence_verdict(confidence, settings, names[0])
         diagnostics.update(confidence=confidence["confidence"], confidence_info=confidence, verdict=verdict)
         if reason:
