@@ -181,11 +181,13 @@ class Settings:
         1: PFARM 13-2 0.0383 -> 0.0381 -> 0.0175, SPRING0028 0.0190 -> 0.0161 -> 0.0167, the generated partial
         collection 0.0050 -> 0.0042 -> 0.0039 (a scan that sees the chest only at its cut had slid along it:
         0.083 -> 0.016).
-      sync_roi_weight: the roi stage weighs each scan's closest points and overlaps by 1 + this x the ROI carried
-        to it, normalised to mean 1 over the scan, so that its smooth placement fits the ROI first and its balance
-        with the other scans stays the groupwise stage's (0: the roi stage equals the groupwise stage). ROI error,
-        groupwise -> roi with 4: 13-2 0.01747 -> 0.01743, SPRING0028 0.01669 -> 0.01594, generated 0.00389 ->
-        0.00382 (2: 0.01747, 0.01613, 0.00381; 8: 0.01752, 0.01579, 0.00379).
+      sync_roi_weight: the roi stage continues the groupwise placement for as many rounds again, weighing each
+        scan's closest points and overlaps by 1 + this x the ROI carried to it, normalised to mean 1 over the scan,
+        so that its smooth placement fits the ROI first and its balance with the other scans stays the groupwise
+        stage's. ROI error / sqrt(area) (bench/collection.py rows), groupwise -> roi with 16: 13-2 0.01714 ->
+        0.01526, SPRING0028 0.01668 -> 0.01608, generated 0.00360 -> 0.00313; with 0 (the groupwise stage
+        continued alone) 0.0154, 0.01661, 0.00325; with 4: 0.01528, 0.01622, 0.00290. From the groupwise stage's
+        own start instead (before session 18), 4: 0.01729, 0.01591, 0.00370, losing to groupwise on two.
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """
@@ -258,7 +260,7 @@ class Settings:
     latent_beta: float = 4.0
     latent_beta_final: float = 1.0
     sync_coupling: float = 1.0
-    sync_roi_weight: float = 4.0
+    sync_roi_weight: float = 16.0
     seed: int = 0
 
     def __post_init__(self):

@@ -12,9 +12,11 @@ placements meet), not from the reference. A region that one scan sees only at it
 its placement slide along the surface, is held where the scans that see it whole put it. Every map of the stage
 then reads this common embedding: part i -> reference is the nearest covered reference vertex of P_i, part ->
 part the nearest placed vertex; a part vertex whose pairwise image its placement lands on (within
-Settings.partial_trust_tol edges) keeps that image, so near-exact pairwise maps stay exact. The roi stage weighs
-data and overlaps by 1 + Settings.sync_roi_weight * u_i on the ROI carried to each part (u_i), normalised to mean
-1 over the part: the placement spends its smooth degrees of freedom on the ROI first.
+Settings.partial_trust_tol edges) keeps that image, so near-exact pairwise maps stay exact. The roi stage
+continues from the groupwise placement, weighing data and overlaps by 1 + Settings.sync_roi_weight * u_i on the
+ROI carried to each part (u_i), normalised to mean 1 over the part: the placement spends its smooth degrees of
+freedom on the ROI first. (Restarted from the groupwise stage's own start it lost to it on two of three partial
+collections: two local minima of one closest-point problem, of which the continued one is the lower.)
 
 Why not the latent recovery of core.groupwise for parts: a part's Neumann eigenbasis does not resolve the
 reference's functions near its cut, and on the PFARM subjects the consistent refinement only reproduced the
@@ -232,6 +234,8 @@ def synchronized_stages(members, refined, parts, scales: dict, settings, last_st
                 overlaps[(a, b)] = found
     stages = ["groupwise"] + (["roi"] if last_stage == "roi" else [])
     embeddings, trusted = {}, {}
+    # each stage starts where the previous one ended: the roi stage refines the groupwise placement
+    placements = dict(zip(held, starts, strict=True))
     for n_stage, stage in enumerate(stages):
         weights = None
         if stage == "roi":
@@ -242,7 +246,8 @@ def synchronized_stages(members, refined, parts, scales: dict, settings, last_st
                 w = 1.0 + settings.sync_roi_weight * roi_functions[i]
                 weights.append(w / float(members[i].spectrum.mass @ w))
         placements = dict(zip(held, joint_placement(
-            shapes, starts, V0, normals_0, overlaps, coupling=settings.sync_coupling, weights=weights,
+            shapes, [placements[i] for i in held], V0, normals_0, overlaps, coupling=settings.sync_coupling,
+            weights=weights,
             progress=None if report is None else
             lambda f, n=n_stage, s=stage: report((n + f) / len(stages), f"{s} stage: scans placed together")),
             strict=True))
