@@ -41,7 +41,7 @@ from .pairmaps import PairMaps, maps_to_user, prepare_shape
 from .partial_landmarks import reflected, steer_part
 from .sampling import farthest_point_sampling
 from .settings import Settings
-from .shot import SurfaceShot, describe, descriptor_map, shot, surface_support, vertex_areas, vertex_normals
+from .shot import SurfaceShot, describe, descriptor_map, grid_support, shot, vertex_areas, vertex_normals
 from .spectra import Spectrum
 from .zoomout import bijective_step, zoomout_schedule
 
@@ -306,6 +306,21 @@ def scale_bounds(area_part: float, area_full: float, min_area: float) -> tuple[f
     return 0.8 * ratio, ratio / math.sqrt(min_area)
 
 
+# farthest-point samples are drawn among this many times their count of grid vertices on a denser part: the same
+# spread at a cost bounded by the count, not the part's vertices (FPS is O(N) per sample: 1.5 s at 85k vertices)
+SAMPLE_POOL = 10
+
+
+def part_samples(vertices: np.ndarray, faces: np.ndarray, n_samples: int, seed: int) -> np.ndarray:
+    """(min(n_samples, N),) vertex ids spread over a part (vertices (N, 3), faces): farthest points among all its
+    vertices, or on a part of more than SAMPLE_POOL x n_samples vertices among a grid_support of that many
+    (unit-free: the grid follows the part's own area)."""
+    pool = np.arange(len(vertices))
+    if len(vertices) > SAMPLE_POOL * n_samples:
+        pool = grid_support(vertices, vertex_areas(vertices, faces), SAMPLE_POOL * n_samples).ids
+    return pool[farthest_point_sampling(vertices[pool], n_samples, seed=seed)]
+
+
 def estimate_part_scale(
     vertices_m: np.ndarray,
     faces_m: np.ndarray,
@@ -325,7 +340,7 @@ def estimate_part_scale(
     Candidates, in order: the same unit (unless below :func:`scale_bounds`), unit conversions (mm, cm, m, inch,
     foot) and the ratio of median edge lengths (a scan cut from a copy of the reference keeps its sampling), these
     only inside the bounds.
-    The samples are farthest points among the part's SHOT support vertices (core.shot.surface_support).
+    The samples are :func:`part_samples`; the unit guess reads each sample's descriptor from its SHOT support cell.
     A candidate c is scored on the part's samples divided by c: SHOT (radius in N's units, as ``descr_n``) ->
     nearest descriptors of N -> ``ransac_rigid`` (inlier distance ``tol``) -> a similarity refitted on its
     inliers (core.align.refine_similarity), whose scale says what c should have been. A guess whose fit agrees
@@ -336,10 +351,7 @@ def estimate_part_scale(
     (most inliers) gives its scale (fitted, but for a unit). ``consistent`` False: none agrees (match_partial then
     raises PartialMatchError). Settings.partial_scale > 0 skips all this.
     """
-    max_neighbors = settings.shot_max_neighbors
-    support = surface_support(vertices_m, vertex_areas(vertices_m, faces_m), radius, max_neighbors)
-    picks = farthest_point_sampling(vertices_m[support.ids], settings.partial_align_samples, seed=settings.seed)
-    samples = support.ids[picks]
+    samples = part_samples(vertices_m, faces_m, settings.partial_align_samples, settings.seed)
     if settings.partial_scale > 0:
         return ScaleEstimate(float(settings.partial_scale), "given", [], float("nan"), True, samples, None, None)
     lo, hi = scale_bounds(area_m, area_n, settings.partial_scale_min_area)
@@ -348,14 +360,14 @@ def estimate_part_scale(
 
     def evaluate(c: float, source: str) -> dict:
         X = vertices_m[samples] / c
-        if source == "unit":  # the likeliest guess: the whole support's descriptors, which match_partial needs anyway
-            full = SurfaceShot(support, shot(vertices_m, faces_m, radius=radius, n_bins=settings.shot_bins,
-                                             query=support.ids, max_neighbors=max_neighbors, name=name))
-            descr = full.values[picks]
+        if source == "unit":  # the likeliest guess: the part's descriptors, which match_partial needs anyway
+            full = describe(vertices_m, faces_m, radius=radius, n_bins=settings.shot_bins,
+                            max_neighbors=settings.shot_max_neighbors, name=name)
+            descr = full.values[full.support.owner[samples]]
         else:
             full = None
             descr = shot(vertices_m / c, faces_m, radius=radius, n_bins=settings.shot_bins, query=samples,
-                         max_neighbors=max_neighbors, name=name)
+                         max_neighbors=settings.shot_max_neighbors, name=name)
         Y = vertices_n[descr_n.ids[descriptor_nn_map(descr, descr_n.values)]]
         R, t, inliers = ransac_rigid(X, Y, tol, seed=settings.seed)
         sigma, _, _, _ = refine_similarity(X, Y, R, t, tol)

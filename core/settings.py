@@ -94,7 +94,8 @@ class Settings:
       partial_fail_inliers: the least share of a part's sampled matches one motion must carry for its scale to
         agree (another object: 2 %; PFARM scans 12-42 %, Suzanne's half 70 %).
       partial_align_tol: RANSAC inlier distance, a fraction of sqrt(area of the full shape).
-      partial_align_samples: farthest-point samples of the part whose matches feed RANSAC and ICP.
+      partial_align_samples: farthest-point samples of the part (core.partial.part_samples) whose matches feed
+        RANSAC and ICP.
       partial_deform_sizes: part eigenfunction counts of the deformation's coarse-to-fine steps.
       partial_geodesic_anchors: candidate anchors of the extrinsic refinement's geodesic correction (limbs in
         another pose than the template's); 0 turns it off.
@@ -104,7 +105,7 @@ class Settings:
         density: 85k vertices over half a body, ~7000) is described at and from one vertex per cell of a grid of
         that density (core.shot.surface_support), each carrying its cell's area, so the cost follows the area,
         not the vertex count; every vertex takes its cell's descriptor. Every shared PFARM cut holds <= 576.
-        0: every vertex.
+        0: every vertex; otherwise at least 50 (five times the neighbours a descriptor needs).
       fspm: FSPM parameters (core.fspm.FSPMSettings, paper values).
       inversion_fill: "random" (paper) or "nearest": how the full -> part inversion fills unhit vertices.
       partial_k_full: final full-shape basis size of Bidirectional Partial ZoomOut (paper: 60).
@@ -187,7 +188,7 @@ class Settings:
         stage's. ROI error / sqrt(area) (bench/collection.py rows), groupwise -> roi with 16: 13-2 0.01714 ->
         0.01526, SPRING0028 0.01668 -> 0.01608, generated 0.00360 -> 0.00313; with 0 (the groupwise stage
         continued alone) 0.0154, 0.01661, 0.00325; with 4: 0.01528, 0.01622, 0.00290. From the groupwise stage's
-        own start instead (before session 18), 4: 0.01729, 0.01591, 0.00370, losing to groupwise on two.
+        own start instead, 4: 0.01729, 0.01591, 0.00370, losing to groupwise on two.
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """
@@ -299,10 +300,12 @@ class Settings:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"Settings.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("partial_geodesic_anchors", "zoomout_dense_sizes", "spectrum_budget", "search_budget",
-                     "shot_max_neighbors"):
+        for name in ("partial_geodesic_anchors", "zoomout_dense_sizes", "spectrum_budget", "search_budget"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Settings.{name} must be >= 0, got {getattr(self, name)}")
+        if self.shot_max_neighbors != 0 and self.shot_max_neighbors < 50:
+            raise ValueError(f"Settings.shot_max_neighbors must be 0 (every vertex) or >= 50, got "
+                             f"{self.shot_max_neighbors}")
         if not (np.isfinite(self.partial_trust_tol) and self.partial_trust_tol >= 0):
             raise ValueError(f"Settings.partial_trust_tol must be >= 0, got {self.partial_trust_tol}")
         if not (np.isfinite(self.partial_scale) and self.partial_scale >= 0):

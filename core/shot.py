@@ -102,24 +102,29 @@ class Support(NamedTuple):
 
 def surface_support(vertices: np.ndarray, area: np.ndarray, radius: float, max_neighbors: int | None) -> Support:
     """The Support of a mesh (vertices (N, 3), vertex areas (N,)) for balls of ``radius``: every vertex while the
-    mean ball holds at most ``max_neighbors`` of them (N pi r^2 / area; None or 0: always), else the first vertex
-    (lowest id) of each occupied cell of a cubic grid whose cells hold about that density."""
-    n = len(vertices)
-    total = float(area.sum())
+    mean ball holds at most ``max_neighbors`` of them (N pi r^2 / area; None or 0: always), else a
+    :func:`grid_support` of that density (max_neighbors per mean ball)."""
     ball = math.pi * radius * radius
-    if not max_neighbors or n * ball / total <= max_neighbors:
-        ids = np.arange(n)
+    if not max_neighbors or len(vertices) * ball / float(area.sum()) <= max_neighbors:
+        ids = np.arange(len(vertices))
         return Support(ids, area, ids)
-    wanted = max_neighbors * total / ball
-    cell = math.sqrt(total / wanted)
+    return grid_support(vertices, area, max_neighbors * float(area.sum()) / ball)
+
+
+def grid_support(vertices: np.ndarray, area: np.ndarray, wanted: float) -> Support:
+    """About ``wanted`` support vertices of a mesh (vertices (N, 3), vertex areas (N,)): the first vertex (lowest
+    id) of each occupied cell of a cubic grid. The grid is the world's axes, so a moved copy of the mesh gets
+    other cells: descriptors from it are rigid-invariant only up to the cells' size."""
+    cell = math.sqrt(float(area.sum()) / wanted)
     for _ in range(4):
         keys = np.floor(vertices / cell).astype(np.int64)
         _, first, owner = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-        # a surface crosses more cells than its area counts in cell areas (obliquely, curved): widen by the excess
+        # a surface crosses more cells than its area counts in cell areas (obliquely, curved): widen by the excess;
+        # after the last pass its support is kept whatever its size
         if len(first) <= 1.1 * wanted:
             break
         cell *= math.sqrt(len(first) / wanted)
-    # np.unique sorts the cells; the support in vertex order keeps it independent of the grid's orientation
+    # np.unique orders the cells lexicographically: the ids ascending instead, owner renumbered to match
     order = np.argsort(first)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))

@@ -39,7 +39,7 @@ SYNC_ITERATIONS = 10  # closest-point / joint least-squares rounds
 OVERLAP_REACH = 3.0  # placements within this many reference edge lengths meet (where an overlap is looked for)
 # the overlap's figures are in the reference's mean edge length (its spacing), not the scans' own: a scan of
 # 16x the vertices (subdivided PFARM cuts) then meets the others where it did, on as much surface
-OVERLAP_TOL = 0.5  # an overlap match lies within this many reference spacings of the other part after the ICP
+OVERLAP_TOL = 0.5  # an overlap match lies within this many spacings (or the other scan's edges, if longer)
 MIN_OVERLAP = 25  # less matched surface than this many squared reference spacings: no overlap term for that pair
 OVERLAP_ICP_POINTS = 2000  # vertices of the overlap the rigid ICP between two scans runs on, at most
 TRIM = 2.5  # closest points farther than TRIM x their median are dropped (a part only overlaps where it has one)
@@ -50,7 +50,8 @@ MIN_COS = 0.3  # and those whose normals disagree
 class Placed:
     """One shape of the joint placement: ``aligned`` (n, 3) its vertices after the rigid motion (reference frame and
     units), ``basis`` (n, k) its displacement functions, ``mass`` (n,), ``normals`` (n, 3) rotated, ``vertices``
-    (n, 3) in the reference's units (the overlap ICP works on them), ``area`` (n,) its vertex areas there."""
+    (n, 3) in the reference's units (the overlap ICP works on them), ``area`` (n,) its vertex areas there, ``edge``
+    its mean edge length there."""
 
     aligned: np.ndarray
     basis: np.ndarray
@@ -58,6 +59,7 @@ class Placed:
     normals: np.ndarray
     vertices: np.ndarray
     area: np.ndarray
+    edge: float
 
 
 def mean_edge(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -101,7 +103,7 @@ def prepare_placement(part, images: np.ndarray, image_normals: np.ndarray, scale
     if np.median(np.einsum("ij,ij->i", normals, image_normals)) < 0:
         normals = -normals
     return Placed(X @ rotation.T + translation, part.spectrum.evecs[:, :k], part.spectrum.mass, normals, X,
-                  vertex_areas(X, part.faces))
+                  vertex_areas(X, part.faces), mean_edge(X, part.faces))
 
 
 def orthogonal_fit(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -126,9 +128,10 @@ def overlap_matches(start_a: np.ndarray, start_b: np.ndarray, a: Placed, b: Plac
 
     start_a (n_a, 3), start_b (n_b, 3): the parts' placements on the reference; spacing: the reference's mean edge
     length. Where the placements meet (within OVERLAP_REACH spacings), part a is carried onto part b by a rigid
-    ICP of their own vertices; then each vertex of a landing within OVERLAP_TOL spacings of a vertex of b is
-    matched to it. Two scans of one subject in one session coincide there; scans in other poses match where they
-    are locally rigid. Either surface covering less than MIN_OVERLAP squared spacings: no overlap.
+    ICP of their own vertices; then each vertex of a landing within OVERLAP_TOL spacings (or of b's mean edges,
+    where b is coarser) of a vertex of b is matched to it. Two scans of one subject in one session coincide there;
+    scans in other poses match where they are locally rigid. Where a's surface within reach, or matched, covers less
+    than MIN_OVERLAP squared spacings: no overlap.
     """
     min_area = MIN_OVERLAP * spacing * spacing
     dist, near_b = cKDTree(start_b).query(start_a, workers=-1)
@@ -142,7 +145,7 @@ def overlap_matches(start_a: np.ndarray, start_b: np.ndarray, a: Placed, b: Plac
     rotation, translation = icp_rigid(a.vertices[icp], tree_b, b.vertices, rotation, translation)
     # every vertex of a, not only where the placements meet: where one of them slid, they do not
     dist, match = tree_b.query(a.vertices @ rotation.T + translation, workers=-1)
-    rows = np.flatnonzero(dist <= OVERLAP_TOL * spacing)
+    rows = np.flatnonzero(dist <= OVERLAP_TOL * max(spacing, b.edge))
     return (rows, match[rows]) if a.area[rows].sum() >= min_area else None
 
 

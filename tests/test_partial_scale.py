@@ -41,7 +41,7 @@ def test_a_part_in_the_same_units_keeps_the_unit_scale(pair, unscaled):
     assert d["verdict"] == "ok" and d["confidence"] >= 0.6
 
 
-@pytest.mark.parametrize("factor", [2.5, 1000.0])
+@pytest.mark.parametrize("factor", [2.5, 1000.0, 0.001])
 def test_the_scale_of_a_scaled_part_is_recovered_and_its_maps_are_as_good(pair, unscaled, factor):
     ref, part, truth = pair
     offset = np.array([3.0, -1.0, 2.0]) * factor

@@ -162,9 +162,10 @@ def test_nearest_descriptor_on_a_dense_remeshing_lands_as_near_as_on_the_mesh_it
     for vertices, faces, bound in ((shape_b.vertices, shape_b.faces, None),
                                    (*midpoint_subdivide(*midpoint_subdivide(shape_b.vertices, shape_b.faces)), 300)):
         descr_b = describe(vertices, faces, radius=0.12 * scale_b, max_neighbors=bound)
+        if bound:
+            assert len(descr_b.ids) < 0.2 * len(vertices)
         match_ab = descriptor_map(descr_a, descr_b)
         hits.append(np.mean(np.linalg.norm(vertices[match_ab] - vertices[truth_ab], axis=1) / scale_b < 0.1))
-    assert len(descr_b.ids) < 0.2 * len(vertices)
     assert hits[1] >= hits[0] - 0.02
 
 

@@ -105,7 +105,7 @@ def _placed(vertices, faces):
     """What overlap_matches reads of a scan already placed in the reference's frame (no displacement basis)."""
     n = len(vertices)
     return Placed(vertices, np.zeros((n, 1)), np.full(n, 1.0 / n), vertex_normals(vertices, faces), vertices,
-                  vertex_areas(vertices, faces))
+                  vertex_areas(vertices, faces), mean_edge(vertices, faces))
 
 
 def test_two_scans_overlap_on_as_much_surface_whatever_their_densities(cut_scans):
