@@ -186,9 +186,10 @@ class Settings:
         scan's closest points and overlaps by 1 + this x the ROI carried to it, normalised to mean 1 over the scan,
         so that its smooth placement fits the ROI first and its balance with the other scans stays the groupwise
         stage's. ROI error / sqrt(area) (bench/collection.py rows), groupwise -> roi with 16: 13-2 0.01714 ->
-        0.01526, SPRING0028 0.01668 -> 0.01608, generated 0.00360 -> 0.00313; with 0 (the groupwise stage
-        continued alone) 0.0154, 0.01661, 0.00325; with 4: 0.01528, 0.01622, 0.00290. From the groupwise stage's
-        own start instead, 4: 0.01729, 0.01591, 0.00370, losing to groupwise on two.
+        0.01526, SPRING0028 0.01668 -> 0.01608, generated 0.00389 -> 0.00299. Measured with the overlap tolerance
+        in reference spacings alone (generated groupwise 0.00360): with 0 (the groupwise stage continued alone)
+        0.0154, 0.01661, 0.00325; with 4: 0.01528, 0.01622, 0.00290; from the groupwise stage's own start
+        instead, 4: 0.01729, 0.01591, 0.00370, losing to groupwise on two.
     Reproducibility
       seed: seeds every random choice (sampling start, inversion fill).
     """
