@@ -340,7 +340,7 @@ def estimate_part_scale(
     Candidates, in order: the same unit (unless below :func:`scale_bounds`), unit conversions (mm, cm, m, inch,
     foot) and the ratio of median edge lengths (a scan cut from a copy of the reference keeps its sampling), these
     only inside the bounds.
-    The samples are :func:`part_samples`; the unit guess reads each sample's descriptor from its SHOT support cell.
+    The samples are :func:`part_samples`.
     A candidate c is scored on the part's samples divided by c: SHOT (radius in N's units, as ``descr_n``) ->
     nearest descriptors of N -> ``ransac_rigid`` (inlier distance ``tol``) -> a similarity refitted on its
     inliers (core.align.refine_similarity), whose scale says what c should have been. A guess whose fit agrees
@@ -360,12 +360,13 @@ def estimate_part_scale(
 
     def evaluate(c: float, source: str) -> dict:
         X = vertices_m[samples] / c
+        full = None
         if source == "unit":  # the likeliest guess: the part's descriptors, which match_partial needs anyway
             full = describe(vertices_m, faces_m, radius=radius, n_bins=settings.shot_bins,
                             max_neighbors=settings.shot_max_neighbors, name=name)
-            descr = full.values[full.support.owner[samples]]
-        else:
-            full = None
+        if full is not None and len(full.ids) == len(vertices_m):
+            descr = full.values[samples]
+        else:  # at the samples themselves: a support cell's descriptor sits up to a cell away from its sample
             descr = shot(vertices_m / c, faces_m, radius=radius, n_bins=settings.shot_bins, query=samples,
                          max_neighbors=settings.shot_max_neighbors, name=name)
         Y = vertices_n[descr_n.ids[descriptor_nn_map(descr, descr_n.values)]]
