@@ -364,7 +364,7 @@ def estimate_part_scale(
         if source == "unit":  # the likeliest guess: the part's descriptors, which match_partial needs anyway
             full = describe(vertices_m, faces_m, radius=radius, n_bins=settings.shot_bins,
                             max_neighbors=settings.shot_max_neighbors, name=name)
-        if full is not None and len(full.ids) == len(vertices_m):
+        if full is not None and full.every_vertex:
             descr = full.values[samples]
         else:  # at the samples themselves: a support cell's descriptor sits up to a cell away from its sample
             descr = shot(vertices_m / c, faces_m, radius=radius, n_bins=settings.shot_bins, query=samples,

@@ -146,11 +146,14 @@ class SurfaceShot:
     def ids(self) -> np.ndarray:
         return self.support.ids
 
+    @property
+    def every_vertex(self) -> bool:
+        """The support is every vertex (values row v is vertex v's own descriptor)."""
+        return len(self.support.ids) == len(self.support.owner)
+
     def dense(self) -> np.ndarray:
         """(N, 32 n_bins): every vertex's descriptor (a copy per vertex only where the support is a sample)."""
-        if len(self.support.ids) == len(self.support.owner):
-            return self.values
-        return self.values[self.support.owner]
+        return self.values if self.every_vertex else self.values[self.support.owner]
 
 
 def descriptor_map(part: SurfaceShot, full: SurfaceShot) -> np.ndarray:
