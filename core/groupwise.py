@@ -222,10 +222,11 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
                                                              if last_stage == "roi" else 0)
     done = [0]
 
-    def step(k: int, stage: str) -> None:
-        done[0] += 1
+    def step(k: int | None, stage: str, message: str = "") -> None:
+        """Progress after a basis size k, or between sizes (k None: the fraction stays)."""
+        done[0] += k is not None
         if report is not None:
-            report(done[0] / steps, f"{stage} stage, basis size {k}")
+            report(done[0] / steps, f"{stage} stage, basis size {k}" if k is not None else f"{stage} stage: {message}")
 
     weights = settings.cycle_weights
     if weights == "round_trip" and (global_latent is None or last_stage == "roi"):
@@ -248,11 +249,14 @@ def consistent_stages(members, refined, local, settings: Settings, last_stage: s
         warnings.append("fewer than two shapes hold the ROI: the 'roi' stage equals 'groupwise'")
         embeddings["roi"] = embeddings["groupwise"]
         return Stages(embeddings, global_latent, cclb, None)
+    # on 10 scans of 200k vertices the embeddings above, the localized basis and the maps at its samples take ~10 s
+    step(None, "roi", "localized basis")
     basis, samples_roi = _local_basis(members, local, with_roi, samples, settings)
     # the roi stage starts again from the pairwise maps, at a larger first size than the groupwise stage: the
     # restart from a coarse size corrects gross errors but blurs fine matches the pairwise maps hold (cats: 55 %
     # of the head's truth rows exact after ZoomOut, 30 % after the groupwise stage), and the ROI needs those
     start = {(i, j): refined.on((i, j), samples_roi[i]) for i, j in network}
+    step(None, "roi", "starting maps at the ROI samples")
     runs = {}
     # from roi_k_init, the restart corrects gross errors of the pairwise maps (cactus, roi all-vertex error with
     # heat geodesics: 0.0050 from 40, 0.0059 at the final size alone, pairwise 0.0061) but blurs maps that are

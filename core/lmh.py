@@ -256,6 +256,7 @@ def auto_localized_harmonics(
     mu_rel = float(mu_rel_start)
     while len(search) < max_solves:
         lu = _factor(L, mass, u, mu_rel * lam[-1], sigma)
+        tick(f"localized harmonics, factorized for solve {len(search) + 1}")  # 3 s of ~9 at 200k vertices
         while True:
             res = _solve(L, mass, phi, u, k_local, mu_rel * lam[-1], eta, sigma, lu)
             search.append((res.mu, res.eta, res.mean_roi_mass, res.ortho_residual))

@@ -7,24 +7,36 @@ exhaustive search costs N per query, so a dense map between two meshes of N vert
 wavelength is ~0.2 sqrt(area), a 1500-sample cell ~0.03), so the search runs in two levels on a partition of the
 shape into the Voronoi cells of its farthest-point samples: each query first finds its nearest samples, then the
 nearest vertex among the cells of those samples and the cells next to them. The cost is s + (a few cells) per
-query instead of N. ``search_index`` builds the partition once per shape; ``nearest_vertices`` searches it, and
+query instead of N. On a mesh much denser than its samples (a 200k-vertex scan: 130 vertices a cell, 2500 in a
+neighbourhood) a search descends through finer levels, down to one of grid cells of about QUERIES_PER_CELL
+vertices: at each the nearest of its samples in the region the coarser cell would search (SearchIndex).
+``search_index`` builds the partition once per shape; ``nearest_vertices`` searches it, and
 falls back to the exhaustive search (core.nn) for a shape without one (at most Settings.search_budget vertices:
 there both cost the same and the exact answer is kept).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from .mesh import face_areas
 from .nn import BLOCK_ELEMENTS, augmented_points, augmented_queries, nearest_neighbors
+from .sampling import grid_samples
 
 QUERIES_PER_CELL = 16  # a search's level has about this many queries per cell (SearchIndex.level)
 NEAR_RINGS = 2  # rings of cells around a query's nearest sample searched
 LEVEL_RATIO = 4  # cells of consecutive levels
+# a level of grid cells below the farthest-point ones where those hold more than this many times QUERIES_PER_CELL
+# vertices (at 2: meshes of over 48k vertices at the default 1500 samples)
+FINE_RATIO = 2
+# a search descends to the next finer level while its cells' neighbourhoods hold more vertices than this on average
+# (meshes of up to ~40k vertices are searched as before: on a 20k mesh 1500 queries meet neighbourhoods of ~1000)
+DESCEND_NEAR = 1500
 
 
 @dataclass(frozen=True)
@@ -44,31 +56,42 @@ class CellLevel:
     near_indptr: np.ndarray
     near_indices: np.ndarray
     reach: sp.csr_matrix  # (c, c) bool: the cells within NEAR_RINGS rings of each cell
+    # (c_coarser, c) bool: for each cell of the next coarser level, the cells of this one whose sample lies within
+    # its NEAR_RINGS rings (the region a search from it covers); None on the coarsest level
+    refines: sp.csr_matrix | None = None
+    grid: bool = False  # samples of a grid (search_index), not a farthest-point prefix
 
 
 @dataclass(frozen=True)
 class SearchIndex:
-    """Cell partitions of one shape at a few sizes (finest first), from the prefixes of one farthest-point sample.
+    """Cell partitions of one shape at a few sizes (finest first): the prefixes of one farthest-point sample, and
+    on a dense mesh a finest level of grid cells.
 
-    A search picks the level whose cells hold about QUERIES_PER_CELL of its queries: every candidate vertex is
-    gathered once per group of queries sharing a cell, so a few queries (the samples of an iteration) are searched
-    fastest in large cells and many (a dense map) in small ones.
+    A search compares its queries with every sample of one farthest-point level (``top``): few queries (the
+    samples of an iteration) start coarse, many (a dense map) at the finest farthest-point level, so that about
+    QUERIES_PER_CELL share each cell and its neighbourhood is gathered once for them. While the neighbourhoods are
+    large (over DESCEND_NEAR vertices: a dense mesh) it descends: at each finer level the nearest of the samples in
+    the region the coarser cell covers. The answer is the nearest vertex in the last cell's neighbourhood.
     """
 
     levels: tuple
     n: int
 
-    def level(self, n_queries: int) -> CellLevel:
-        """The coarsest level with at least n_queries / QUERIES_PER_CELL cells, else the finest."""
-        for level in reversed(self.levels):
-            if len(level.samples) * QUERIES_PER_CELL >= n_queries:
-                return level
-        return self.levels[0]
+    def top(self, n_queries: int) -> int:
+        """Position of the coarsest farthest-point level with at least n_queries / QUERIES_PER_CELL cells, else
+        of the finest."""
+        sampled = [a for a, level in enumerate(self.levels) if not level.grid]
+        for a in reversed(sampled):
+            if len(self.levels[a].samples) * QUERIES_PER_CELL >= n_queries:
+                return a
+        return sampled[0]
 
 
 def search_index(vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray) -> SearchIndex:
     """The SearchIndex of a mesh (vertices (N, 3), faces (F, 3)) from samples (s,) in farthest-point order (each
-    prefix is a farthest-point sample too): levels of s, s / 4, s / 16, ... cells, the coarsest of >= 64."""
+    prefix is a farthest-point sample too): levels of s, s / 4, s / 16, ... cells, the coarsest of >= 64, and
+    where N / QUERIES_PER_CELL >= FINE_RATIO s, a finest level of about that many grid cells
+    (core.sampling.grid_samples: O(N log N), where farthest points cost O(N) a sample)."""
     samples = np.asarray(samples, dtype=np.int64)
     ends = np.asarray(faces, dtype=np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     levels, c = [], len(samples)
@@ -77,6 +100,13 @@ def search_index(vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray) -
         c //= LEVEL_RATIO
         if c < 64:
             break
+    levels = [dataclasses.replace(level, refines=_refines(level, coarser))
+              for level, coarser in zip(levels, levels[1:] + [None], strict=True)]
+    wanted = len(vertices) / QUERIES_PER_CELL
+    if wanted >= FINE_RATIO * len(samples):
+        fine, _ = grid_samples(vertices, float(face_areas(vertices, faces).sum()), wanted)
+        level = _cell_level(vertices, ends, fine)
+        levels.insert(0, dataclasses.replace(level, refines=_refines(level, levels[0]), grid=True))
     return SearchIndex(tuple(levels), len(vertices))
 
 
@@ -105,6 +135,18 @@ def _cell_level(vertices: np.ndarray, ends: np.ndarray, samples: np.ndarray) -> 
                      (reach > 0).tocsr())
 
 
+def _refines(level: CellLevel, coarser: CellLevel | None) -> sp.csr_matrix | None:
+    """CellLevel.refines of level against the next coarser level (None: level is the coarsest)."""
+    if coarser is None:
+        return None
+    c = len(level.samples)
+    owners = sp.csr_matrix((np.ones(c, dtype=np.int32), (coarser.cell[level.samples], np.arange(c))),
+                           shape=(len(coarser.samples), c))
+    refines = ((coarser.reach.astype(np.int32) @ owners) > 0).tocsr()
+    refines.sort_indices()
+    return refines
+
+
 def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex | None,
                      allowed: np.ndarray | None = None, *, sq_norms: np.ndarray | None = None) -> np.ndarray:
     """(m,) for each query row the vertex whose row of points is nearest.
@@ -128,20 +170,34 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
         raise ValueError(f"points {points.shape} (an index of {index.n} vertices) and queries {queries.shape} must be "
                          f"2-D with equal widths")
     q = augmented_queries(queries)
-    level = index.level(len(queries))
-    samples = level.samples if allowed is None else level.samples[allowed[level.samples]]
+    start = index.top(len(queries))
+    top = index.levels[start]
+    samples = top.samples if allowed is None else top.samples[allowed[top.samples]]
     if len(samples) < 2:
         return nearest_vertices(points, queries, None, allowed, sq_norms=sq_norms)
-    sample_norms, row_norms = (None, None) if sq_norms is None else (sq_norms[samples], sq_norms[level.order])
-    first, second = (level.cell[samples[h]] for h in _nearest_two(augmented_points(points[samples], sample_norms), q))
-    rows = augmented_points(points[level.order], row_norms)
-    kept = None if allowed is None else allowed[level.order]
-    found, score = _fine(rows, q, first, level, kept)
+
+    def augmented(ids):
+        return augmented_points(points[ids], None if sq_norms is None else sq_norms[ids])
+
+    first, second = (top.cell[samples[h]] for h in _nearest_two(augmented(samples), q))
     # a query whose second nearest sample lies beyond the first one's neighbourhood sits between two regions
     # of the shape that embed alike (a near-symmetry): its answer may be in either, so both are searched
-    far = np.flatnonzero(~np.asarray(level.reach[first, second]).ravel())
+    far = np.flatnonzero(~np.asarray(top.reach[first, second]).ravel())
+    second = second[far]
+    level = top
+    for finer in reversed(index.levels[:start]):
+        kept = None if allowed is None else allowed[finer.samples]
+        if len(level.near_indices) <= DESCEND_NEAR * len(level.samples) or (kept is not None and not kept.any()):
+            break
+        rows, refines = augmented(finer.samples), finer.refines
+        first = _best_rows(rows, q, first, refines.indptr, refines.indices, kept)[0]
+        second = _best_rows(rows, q[far], second, refines.indptr, refines.indices, kept)[0]
+        level = finer
+    rows = augmented(level.order)
+    kept = None if allowed is None else allowed[level.order]
+    found, score = _best_rows(rows, q, first, level.near_indptr, level.near_indices, kept)
     if len(far):
-        other, other_score = _fine(rows, q[far], second[far], level, kept)
+        other, other_score = _best_rows(rows, q[far], second, level.near_indptr, level.near_indices, kept)
         better = other_score > score[far]
         found[far[better]] = other[better]
     return level.order[found]
@@ -160,15 +216,16 @@ def _nearest_two(p_rows: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndar
     return first, second
 
 
-def _fine(rows: np.ndarray, q: np.ndarray, cells: np.ndarray, level: CellLevel, kept: np.ndarray | None
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """(positions in level.order (m,), their scores (m,)): the best row (rows (N, d + 1), the augmented embedding
-    in level.order) for each query among the neighbourhood of its cell (m,), one product per cell; kept : (N,)
-    bool in that order, the rows that may be answers, or None."""
+def _best_rows(rows: np.ndarray, q: np.ndarray, cells: np.ndarray, indptr: np.ndarray, indices: np.ndarray,
+               kept: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(row ids (m,), their scores (m,)): for each augmented query (m, d + 1) the best of the augmented rows (r, d + 1)
+    among the candidates of its cell (m,), indices[indptr[c] : indptr[c + 1]] (CSR), one product per cell; kept :
+    (r,) bool, the rows that may be answers (a cell without one searches all of them), or None."""
     found, best = np.empty(len(q), dtype=np.int64), np.empty(len(q), dtype=np.float32)
+    if not len(q):
+        return found, best
     by_cell = np.argsort(cells, kind="stable")
     bounds = np.flatnonzero(np.diff(cells[by_cell])) + 1
-    indptr, indices = level.near_indptr, level.near_indices
     for group in np.split(by_cell, bounds):
         c = cells[group[0]]
         near = indices[indptr[c] : indptr[c + 1]]

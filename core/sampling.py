@@ -1,6 +1,9 @@
-"""Farthest-point sampling of vertices, used to run iterative refinements on a subsample."""
+"""Vertex samples of a mesh: farthest points (the iterative refinements run on them), cells of a cubic grid
+(bounded SHOT supports, the finest search cells) and the mass of each sample's cell."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -30,6 +33,27 @@ def _squared_distance(cols: list, c: int) -> np.ndarray:
     for col in cols[1:]:
         out += np.square(col - col[c])
     return out
+
+
+def grid_samples(vertices: np.ndarray, area: float, wanted: float) -> tuple[np.ndarray, np.ndarray]:
+    """About ``wanted`` vertices of a surface of total ``area`` (vertices (N, 3)): the first vertex (lowest id) of
+    each occupied cell of a cubic grid. Returns (ids (S,) ascending, owner (N,) each vertex's cell: the position of
+    its cell's vertex in ids). O(N log N), where farthest points cost O(N) per sample. The grid is the world's
+    axes, so a moved copy of the mesh gets other cells."""
+    cell = math.sqrt(area / wanted)
+    for _ in range(4):
+        keys = np.floor(vertices / cell).astype(np.int64)
+        _, first, owner = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        # a surface crosses more cells than its area counts in cell areas (obliquely, curved): widen by the excess;
+        # after the last pass the cells are kept whatever their number
+        if len(first) <= 1.1 * wanted:
+            break
+        cell *= math.sqrt(len(first) / wanted)
+    # np.unique orders the cells lexicographically: the ids ascending instead, owner renumbered to match
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return first[order], rank[owner.reshape(-1)]
 
 
 def sample_mass(vertices: np.ndarray, mass: np.ndarray, samples: np.ndarray) -> np.ndarray:

@@ -36,6 +36,7 @@ from scipy.spatial import cKDTree
 
 from .mesh import MeshError, face_areas, validate_mesh
 from .nn import nearest_neighbors
+from .sampling import grid_samples
 
 N_AZIMUTH = 8
 N_ELEVATION = 2
@@ -112,24 +113,11 @@ def surface_support(vertices: np.ndarray, area: np.ndarray, radius: float, max_n
 
 
 def grid_support(vertices: np.ndarray, area: np.ndarray, wanted: float) -> Support:
-    """About ``wanted`` support vertices of a mesh (vertices (N, 3), vertex areas (N,)): the first vertex (lowest
-    id) of each occupied cell of a cubic grid. The grid is the world's axes, so a moved copy of the mesh gets
-    other cells: descriptors from it are rigid-invariant only up to the cells' size."""
-    cell = math.sqrt(float(area.sum()) / wanted)
-    for _ in range(4):
-        keys = np.floor(vertices / cell).astype(np.int64)
-        _, first, owner = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-        # a surface crosses more cells than its area counts in cell areas (obliquely, curved): widen by the excess;
-        # after the last pass its support is kept whatever its size
-        if len(first) <= 1.1 * wanted:
-            break
-        cell *= math.sqrt(len(first) / wanted)
-    # np.unique orders the cells lexicographically: the ids ascending instead, owner renumbered to match
-    order = np.argsort(first)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    owner = rank[owner.reshape(-1)]
-    return Support(first[order], np.bincount(owner, weights=area, minlength=len(first)), owner)
+    """About ``wanted`` support vertices of a mesh (vertices (N, 3), vertex areas (N,)): the first vertex of each
+    occupied cell of a cubic grid (core.sampling.grid_samples), carrying its cell's area. The grid is the world's
+    axes: descriptors from it are rigid-invariant only up to the cells' size."""
+    ids, owner = grid_samples(vertices, float(area.sum()), wanted)
+    return Support(ids, np.bincount(owner, weights=area, minlength=len(ids)), owner)
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from core.maps import fm_from_p2p
 from core.nn import nearest_neighbors, stacked_search
 from core.pairmaps import prepare_shape
 from core.pairwise import shape_sampling
-from core.recovery import NEAR_RINGS, nearest_vertices, search_index
+from core.recovery import DESCEND_NEAR, NEAR_RINGS, QUERIES_PER_CELL, nearest_vertices, search_index
 from core.sampling import farthest_point_sampling
 from core.settings import Settings
 from core.synthetic import make_pair
@@ -70,6 +70,48 @@ def test_the_cell_search_is_the_exhaustive_search(pair, k, noise, queries):
     assert all(ring[exact[q], found[q]] for q in off), "an answer lies beyond one ring of the exhaustive one"
 
 
+@pytest.fixture(scope="module")
+def dense_index(pair):
+    """The fixture's shape a as a mesh far denser than its samples (150 farthest points, ~130 vertices a cell: a
+    200k-vertex scan at the default 1500): a level of grid cells below them, reached by descending."""
+    a = pair["a"]
+    index = search_index(a.vertices, a.faces, farthest_point_sampling(a.vertices, 150, seed=0))
+    grid, fps = index.levels[0], index.levels[1]
+    assert grid.grid and not fps.grid and len(fps.samples) == 150
+    assert len(fps.near_indices) > DESCEND_NEAR * len(fps.samples)
+    assert abs(len(grid.samples) - len(a.vertices) / QUERIES_PER_CELL) < 0.15 * len(a.vertices) / QUERIES_PER_CELL
+    return index
+
+
+@pytest.mark.parametrize("k, noise", [(60, 0.0), (100, 0.3)])
+@pytest.mark.parametrize("queries", ["every vertex", "samples"])
+def test_the_descending_search_of_a_dense_mesh_is_the_exhaustive_search(pair, dense_index, k, noise, queries):
+    """>= 99 % of the answers are the exhaustive search's, the others one ring from it, when the search descends
+    from large farthest-point cells to the grid cells, for a dense map and for 1500 queries."""
+    points, queried = _embeddings(pair, k, noise)
+    if queries == "samples":
+        queried = queried[np.random.default_rng(1).choice(len(queried), 1500, replace=False)]
+    exact = nearest_neighbors(points, queried)
+    found = nearest_vertices(points, queried, dense_index)
+    same = found == exact
+    assert same.mean() >= 0.99, f"{same.mean():.4f} of the answers are the exhaustive search's"
+    ring = _ring(pair["a"].faces, len(points))
+    assert all(ring[exact[q], found[q]] for q in np.flatnonzero(~same)), "an answer beyond one ring"
+    allowed = pair["a"].vertices[:, 0] > np.median(pair["a"].vertices[:, 0])
+    kept = nearest_vertices(points, queried, dense_index, allowed)
+    assert allowed[kept].all()
+
+
+def test_a_finer_level_refines_each_coarser_cell_into_the_cells_whose_sample_it_reaches(dense_index):
+    """CellLevel.refines: for each cell of the coarser level, exactly the finer cells whose sample lies in a cell
+    within NEAR_RINGS rings of it (the region a search from that cell covers)."""
+    for finer, coarser in zip(dense_index.levels, dense_index.levels[1:], strict=False):
+        reach = coarser.reach.toarray()
+        expected = reach[:, coarser.cell[finer.samples]]
+        assert np.array_equal(finer.refines.toarray(), expected)
+    assert dense_index.levels[-1].refines is None
+
+
 def test_the_cell_search_keeps_to_the_allowed_vertices(pair):
     """Images restricted to a region of a (a part's coverage of the reference), for the queries from the
     vertices of b whose true image lies there."""
@@ -88,6 +130,7 @@ def test_every_vertex_lies_in_one_cell_of_each_level_and_in_its_neighbourhood(pa
     n = len(pair["a"].vertices)
     sizes = [len(level.samples) for level in index.levels]
     assert sizes == sorted(sizes, reverse=True) and sizes[0] == Settings().zoomout_samples
+    assert not any(level.grid for level in index.levels)  # 20k vertices: 13 a cell at 1500 samples
     for level in index.levels:
         assert level.cell.shape == (n,) and level.cell.min() >= 0 and level.cell.max() < len(level.samples)
         assert (level.cell[level.samples] == np.arange(len(level.samples))).all()
@@ -107,7 +150,8 @@ def test_a_cells_neighbourhood_is_every_vertex_within_two_rings_of_cells_even_fo
     n = len(a.vertices)
     samples = farthest_point_sampling(a.vertices, 256, seed=0)
     index = search_index(a.vertices, a.faces, samples)
-    assert [len(level.samples) for level in index.levels] == [256, 64]
+    assert [len(level.samples) for level in index.levels if not level.grid] == [256, 64]
+    assert index.levels[0].grid  # and ~1250 grid cells below them
     ends = a.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     for level in index.levels:
         c = len(level.samples)
