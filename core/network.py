@@ -10,19 +10,17 @@ Shapes enter as ``Member``s: validated meshes with their spectra in the collecti
 
 from __future__ import annotations
 
-import functools
 import json
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from .diskcache import content_key
 from .executor import Failure, Task
-from .maps import fm_from_p2p, invert_p2p
+from .maps import fm_from_p2p, invert_p2p, p2p_from_fm
 from .mesh import MeshReport, p2p_from_user
-from .pairwise import PairMaps, PreparedShape, Sampling, match_prepared, prepare_full_shape, refined_map
+from .pairwise import PairMaps, PreparedShape, Sampling, match_prepared, prepare_full_shape
 from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings, match_partial
 from .settings import Settings
 from .spectra import Spectrum
@@ -64,17 +62,16 @@ class Member:
 class EdgeMaps:
     """The pairwise stage's vertex maps by directed edge (i, j), between the clean meshes.
 
-    An edge that ZoomOut refined on vertex samples is kept as ZoomOut's last functional maps (core.pairwise.
-    refined_map reads the vertex map from them) and, where the refinement had it, its vertex map on the
-    samples: the dense vertex map costs a nearest-neighbour search over all vertices of both shapes (seconds on
-    a 200k-vertex scan), so it is recovered only where it is used (the ROI transfer's paths, the pairwise stage's
-    answers), and the consistent refinement (core.groupwise) starts from the map on the samples.
+    An edge that ZoomOut refined on vertex samples is kept as its final functional map C_ji and its vertex
+    map on the samples: the dense vertex map costs a nearest-neighbour search over all vertices of both
+    shapes (most of a subsampled ZoomOut's time), so it is recovered only where it is used (the ROI
+    transfer's paths, the pairwise stage's answers), and the consistent refinement (core.groupwise) starts
+    from the map on the samples.
     """
 
     def __init__(self):
         self._dense: dict[tuple[int, int], np.ndarray] = {}
-        # edge -> callable(rows (r,) or None) -> its vertex map at those vertices of i (None: every vertex)
-        self._pending: dict[tuple[int, int], Callable] = {}
+        self._pending: dict[tuple[int, int], tuple] = {}
         self._sampled: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def __setitem__(self, key, p2p_ij: np.ndarray) -> None:
@@ -83,17 +80,8 @@ class EdgeMaps:
     def add_sampled(self, key, fm_ji, evecs_j, evecs_i, samples_i, p2p_samples, search_j=None) -> None:
         """Edge i -> j as fm_ji (k, k) with the bases it maps (evecs_j (n_j, >=k), evecs_i (n_i, >=k)) and its
         vertex map on samples_i (s,): p2p_samples (s,) vertex ids on j; search_j : j's search index or None."""
-        self._pending[key] = functools.partial(refined_map, fm_ji, None, evecs_j, evecs_i, 0.0, search_j)
+        self._pending[key] = (fm_ji, evecs_j, evecs_i, search_j)
         self._sampled[key] = (samples_i, p2p_samples)
-
-    def add_refined(self, i: int, j: int, fm_ij, fm_ji, members: list, settings: Settings) -> None:
-        """Edges i -> j and j -> i from ZoomOut's last functional maps fm_ij (k, k), fm_ji (k, k) of a pair
-        matched with recover=False (core.pairwise.match_prepared), read as core.pairwise.refined_map reads them."""
-        k, w_bij = settings.zoomout_k_final, settings.zoomout_bijective_final
-        for x, y, fm_yx, fm_xy in ((i, j, fm_ji, fm_ij), (j, i, fm_ij, fm_ji)):
-            basis_x, basis_y = members[x].spectrum.evecs[:, :k], members[y].spectrum.evecs[:, :k]
-            self._pending[(x, y)] = functools.partial(refined_map, fm_yx, fm_xy, basis_y, basis_x, w_bij,
-                                                      members[y].sampling.search)
 
     def __contains__(self, key) -> bool:
         return key in self._dense or key in self._pending
@@ -105,9 +93,10 @@ class EdgeMaps:
         return len(set(self._dense) | set(self._pending))
 
     def __getitem__(self, key) -> np.ndarray:
-        """(n_i,) the dense vertex map i -> j (recovered now if it was kept as functional maps)."""
+        """(n_i,) the dense vertex map i -> j (recovered now if it was kept as a functional map)."""
         if key in self._pending:
-            self._dense[key] = self._pending.pop(key)(None)
+            fm_ji, evecs_j, evecs_i, search_j = self._pending.pop(key)
+            self._dense[key] = p2p_from_fm(fm_ji, evecs_j, evecs_i, search_1=search_j)
         return self._dense[key]
 
     def on(self, key, rows: np.ndarray) -> np.ndarray:
@@ -129,7 +118,8 @@ class EdgeMaps:
     def at(self, key, rows: np.ndarray) -> np.ndarray:
         """(r,) the vertex map i -> j at the vertices ``rows`` of i, without recovering it elsewhere."""
         if key in self._pending:
-            return self._pending[key](rows)
+            fm_ji, evecs_j, evecs_i, search_j = self._pending[key]
+            return p2p_from_fm(fm_ji, evecs_j, evecs_i[rows], search_1=search_j)
         return self[key][rows]
 
     def renumbered(self, position: dict) -> EdgeMaps:
@@ -252,17 +242,14 @@ def match_network(members, prepared, edges, parts, settings, runner, report, war
                 else:
                     fm_to_ref[a] = pm.fm_ab
             initial[(a, b)], initial[(b, a)] = pm.initial_ab, pm.initial_ba
-            if pm.refined_fms is not None:
-                refined.add_refined(a, b, *pm.refined_fms, members, settings)
-            else:
-                refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
+            refined[(a, b)], refined[(b, a)] = pm.refined_ab, pm.refined_ba
         done[0] += len(wave)
     return initial, refined, covered, info
 
 
 # the settings read after the pairwise stage: changing them keeps a cached edge valid
 _LATER_SETTINGS = ("cclb_", "lmh_", "roi_", "latent_", "cycle_weights", "partial_trust_tol", "sync_")
-_EDGE_CACHE_VERSION = "pairwise-edge-3"  # 2: the pair's diagnostics are kept; 3: or its refined functional maps
+_EDGE_CACHE_VERSION = "pairwise-edge-2"  # 2: the pair's diagnostics are kept
 
 
 def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Settings, start, extra: tuple) -> str:
@@ -273,12 +260,9 @@ def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Setti
 
 def _pair_arrays(pm: PairMaps) -> dict:
     """What the collection keeps of a matched pair, as arrays for core.diskcache."""
-    arrays = {"initial_ab": pm.initial_ab, "initial_ba": pm.initial_ba, "fm_ab": pm.fm_ab,
-              "warnings": np.array(pm.warnings, dtype=str), "diagnostics": np.array(json.dumps(_plain(pm.diagnostics)))}
-    if pm.refined_fms is None:
-        arrays["refined_ab"], arrays["refined_ba"] = pm.refined_ab, pm.refined_ba
-    else:
-        arrays["refined_fm_ab"], arrays["refined_fm_ba"] = pm.refined_fms
+    arrays = {"initial_ab": pm.initial_ab, "initial_ba": pm.initial_ba, "refined_ab": pm.refined_ab,
+              "refined_ba": pm.refined_ba, "fm_ab": pm.fm_ab, "warnings": np.array(pm.warnings, dtype=str),
+              "diagnostics": np.array(json.dumps(_plain(pm.diagnostics)))}
     if pm.covered_b is not None:
         arrays["covered_b"] = pm.covered_b
     return arrays
@@ -297,11 +281,9 @@ def _plain(diagnostics: dict) -> dict:
 def _cached_pair(arrays: dict | None) -> PairMaps | None:
     if arrays is None:
         return None
-    fms = (arrays["refined_fm_ab"], arrays["refined_fm_ba"]) if "refined_fm_ab" in arrays else None
-    return PairMaps(arrays["initial_ab"], arrays["initial_ba"], arrays.get("refined_ab"), arrays.get("refined_ba"),
+    return PairMaps(arrays["initial_ab"], arrays["initial_ba"], arrays["refined_ab"], arrays["refined_ba"],
                     arrays["fm_ab"], reports=(), warnings=[str(w) for w in arrays["warnings"]],
-                    covered_b=arrays.get("covered_b"), diagnostics=json.loads(str(arrays["diagnostics"])),
-                    refined_fms=fms)
+                    covered_b=arrays.get("covered_b"), diagnostics=json.loads(str(arrays["diagnostics"])))
 
 
 def _full_shape_task(prepared, settings: Settings) -> PreparedShape:
@@ -312,8 +294,7 @@ def _full_shape_task(prepared, settings: Settings) -> PreparedShape:
 def _full_pair_task(a: PreparedShape, b: PreparedShape, settings: Settings, start, both_orientations: bool
                     ) -> PairMaps | Failure:
     try:
-        # the refined maps are read from ZoomOut's last functional maps where they are used (EdgeMaps)
-        return match_prepared(a, b, settings, fm_start=start, both_orientations=both_orientations, recover=False)
+        return match_prepared(a, b, settings, fm_start=start, both_orientations=both_orientations)
     except MATCH_ERRORS as exc:
         return Failure(str(exc))
 

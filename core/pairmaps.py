@@ -25,21 +25,18 @@ class PairMaps:
     reports: what inspect_mesh found on a and b; timings: seconds per stage; warnings: messages.
     Partial pairs (a the part, b the full shape) also fill ``covered_b`` (N_b,) bool, the vertices of b
     with a counterpart on a, and ``diagnostics`` (rank r, slope, area ratio, the initialiser used, ...).
-    refined_fms : (fm_ab, fm_ba) ZoomOut's last functional maps where the refined maps were left to the caller
-    (core.pairwise.match_prepared with recover=False: refined_ab and refined_ba are None), else None.
     """
 
     initial_ab: np.ndarray
     initial_ba: np.ndarray
-    refined_ab: np.ndarray | None
-    refined_ba: np.ndarray | None
+    refined_ab: np.ndarray
+    refined_ba: np.ndarray
     fm_ab: np.ndarray
     reports: tuple[MeshReport, MeshReport]
     timings: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     covered_b: np.ndarray | None = None
     diagnostics: dict = field(default_factory=dict)
-    refined_fms: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def prepare_shape(shape, name: str, settings: Settings, n_eigs: int | None = None) -> tuple[CleanMesh, Spectrum]:

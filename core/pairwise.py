@@ -23,7 +23,7 @@ from .recovery import SearchIndex, search_index
 from .sampling import farthest_point_sampling, sample_mass
 from .settings import Settings
 from .spectra import Spectrum
-from .zoomout import bijective_vertex_map, bijective_zoomout, zoomout
+from .zoomout import bijective_vertex_maps, bijective_zoomout, zoomout
 
 
 def shape_descriptors(spec: Spectrum, settings: Settings, landmarks: np.ndarray | None = None) -> np.ndarray:
@@ -167,7 +167,7 @@ def match_pair(
 
 def match_prepared(
     a: PreparedShape, b: PreparedShape, settings: Settings, fm_start: np.ndarray | None = None, landmarks=None,
-    both_orientations: bool = False, recover: bool = True,
+    both_orientations: bool = False,
 ) -> PairMaps:
     """match_pair on two prepared full shapes: fitted functional map, its vertex maps, refinement.
 
@@ -179,10 +179,6 @@ def match_prepared(
     image) needs the orientation-reversing map, which the orientation term otherwise rules out. Every map
     sends each landmark to its partner. both_orientations : try both without landmarks too (a pair of which one
     shape may be mirrored, e.g. matched to the reference with landmarks).
-    recover : False leaves the refined vertex maps to the caller where ZoomOut refines (Settings.refine
-    "zoomout", no landmarks): refined_ab and refined_ba are None and ``refined_fms`` holds ZoomOut's last
-    functional maps, which ``refined_map`` reads them from, on every vertex or on a few (a collection of
-    200k-vertex scans needs most of its edges on samples only: each dense map costs seconds).
     """
     t = time.perf_counter()
     spec_a, spec_b = a.spectrum, b.spectrum
@@ -209,12 +205,7 @@ def match_prepared(
     timings = {"initial": time.perf_counter() - t}
 
     t = time.perf_counter()
-    refined_fms = None
-    if not recover and settings.refine == "zoomout" and landmarks is None:
-        refined_ab = refined_ba = None
-        refined_fms = zoomout_pair(initial_ab, initial_ba, fm_ab, a, b, settings)
-    else:
-        refined_ab, refined_ba = refine_pair(initial_ab, initial_ba, fm_ab, a, b, settings)
+    refined_ab, refined_ba = refine_pair(initial_ab, initial_ba, fm_ab, a, b, settings)
     timings["zoomout"] = time.perf_counter() - t
     diagnostics = {}
     if landmarks is not None:
@@ -233,7 +224,6 @@ def match_prepared(
         reports=(a.report, b.report),
         timings=timings,
         diagnostics=diagnostics,
-        refined_fms=refined_fms,
     )
 
 
@@ -268,37 +258,18 @@ def refine_pair(
             search_1=a.search,
             search_2=b.search,
         )
-    final_ab, final_ba = zoomout_pair(p2p_ab, p2p_ba, fm_ab, a, b, settings)
+    # each direction queries the samples of the shape it maps from
     w_bij = settings.zoomout_bijective_final
+    args = dict(k_final=k_final, step=settings.zoomout_step, dense_sizes=settings.zoomout_dense_sizes,
+                dense=None if w_bij else True)
+    # the initial maps are the vertex maps of fm_ab and fm_ab^T: ZoomOut's first (dense) size starts from them
+    final_ab, refined_ba = zoomout(fm_ab, spec_a.evecs, spec_b.evecs, spec_b.mass, samples_2=b.samples,
+                                   weights_2=b.sample_weights, search_1=a.search, p2p_21=p2p_ba, **args)
+    final_ba, refined_ab = zoomout(fm_ab.T, spec_b.evecs, spec_a.evecs, spec_a.mass, samples_2=a.samples,
+                                   weights_2=a.sample_weights, search_1=b.search, p2p_21=p2p_ab, **args)
     if w_bij:
         tick("ZoomOut done both ways")
-    evecs_a, evecs_b = spec_a.evecs[:, :k_final], spec_b.evecs[:, :k_final]
-    return (refined_map(final_ba, final_ab, evecs_b, evecs_a, w_bij, b.search),
-            refined_map(final_ab, final_ba, evecs_a, evecs_b, w_bij, a.search))
-
-
-def zoomout_pair(p2p_ab: np.ndarray, p2p_ba: np.ndarray, fm_ab: np.ndarray, a: PreparedShape, b: PreparedShape,
-                 settings: Settings) -> tuple[np.ndarray, np.ndarray]:
-    """ZoomOut's last functional maps (fm_ab, fm_ba) (k_final, k_final) in each direction from the initial maps
-    p2p_ab (N_a,), p2p_ba (N_b,) (the dense vertex maps of the fitted fm_ab^T and fm_ab); each direction queries
-    the samples of the shape it maps from. Their vertex maps: ``refined_map``."""
-    spec_a, spec_b = a.spectrum, b.spectrum
-    args = dict(k_final=settings.zoomout_k_final, step=settings.zoomout_step, dense_sizes=settings.zoomout_dense_sizes,
-                dense=None)
-    # ZoomOut's first (dense) size starts from the initial maps
-    final_ab, _ = zoomout(fm_ab, spec_a.evecs, spec_b.evecs, spec_b.mass, samples_2=b.samples,
-                          weights_2=b.sample_weights, search_1=a.search, p2p_21=p2p_ba, **args)
-    final_ba, _ = zoomout(fm_ab.T, spec_b.evecs, spec_a.evecs, spec_a.mass, samples_2=a.samples,
-                          weights_2=a.sample_weights, search_1=b.search, p2p_21=p2p_ab, **args)
-    return final_ab, final_ba
-
-
-def refined_map(fm_12: np.ndarray, fm_21: np.ndarray | None, evecs_1: np.ndarray, evecs_2: np.ndarray, w_bij: float,
-                search_1: SearchIndex | None, rows_2: np.ndarray | None = None) -> np.ndarray:
-    """The refined vertex map 2 -> 1, (n2,) or (r,) at the vertices rows_2 (r,) of shape 2, from ZoomOut's last
-    functional maps fm_12 (k, k) and fm_21 (k, k) (evecs (n, k)): with w_bij > 0 both recover it (Bijective
-    ZoomOut's last step: the bijectivity term pulls each direction towards the other), else fm_12 alone
-    (fm_21 may be None)."""
-    if w_bij:
-        return bijective_vertex_map(fm_12, fm_21, evecs_1, evecs_2, w_bij, search_1=search_1, rows_2=rows_2)
-    return p2p_from_fm(fm_12, evecs_1, evecs_2 if rows_2 is None else evecs_2[rows_2], search_1=search_1)
+        # both directions' last functional maps recover each vertex map (Bijective ZoomOut's last step)
+        return bijective_vertex_maps(final_ab, final_ba, spec_a.evecs[:, :k_final], spec_b.evecs[:, :k_final], w_bij,
+                                     search_1=a.search, search_2=b.search)
+    return refined_ab, refined_ba

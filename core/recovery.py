@@ -37,6 +37,7 @@ FINE_RATIO = 2
 # a search descends to the next finer level while its cells' neighbourhoods hold more vertices than this on average
 # (meshes of up to ~40k vertices are searched as before: on a 20k mesh 1500 queries meet neighbourhoods of ~1000)
 DESCEND_NEAR = 1500
+TOP_CELLS = 300  # the fewest cells a descending search starts from (SearchIndex.top)
 
 
 @dataclass(frozen=True)
@@ -78,13 +79,24 @@ class SearchIndex:
     n: int
 
     def top(self, n_queries: int) -> int:
-        """Position of the coarsest farthest-point level with at least n_queries / QUERIES_PER_CELL cells, else
-        of the finest."""
+        """Position of the coarsest farthest-point level with at least n_queries / QUERIES_PER_CELL cells (else
+        the finest), moved where the search descends from it: to the first of at least TOP_CELLS cells if it has
+        fewer (a coarser level's nearest sample is no guide to the finer cells: on a 20k mesh, 75 cells put 0.1 %
+        of a dense map's answers beyond a ring of the exhaustive ones), and from the finest to the next coarser
+        where a grid level lies below (descending through the finest costs ~80 comparisons a query, not 1500)."""
         sampled = [a for a, level in enumerate(self.levels) if not level.grid]
-        for a in reversed(sampled):
-            if len(self.levels[a].samples) * QUERIES_PER_CELL >= n_queries:
-                return a
-        return sampled[0]
+        top = next((a for a in reversed(sampled) if len(self.levels[a].samples) * QUERIES_PER_CELL >= n_queries),
+                   sampled[0])
+        if top == sampled[0] and self.levels[0].grid and len(sampled) > 1:
+            top = sampled[1]
+        while top != sampled[0] and len(self.levels[top].samples) < TOP_CELLS and _descends(self.levels[top]):
+            top = sampled[sampled.index(top) - 1]
+        return top
+
+
+def _descends(level: CellLevel) -> bool:
+    """Whether a search goes on to a finer level from this one (neighbourhoods over DESCEND_NEAR vertices)."""
+    return len(level.near_indices) > DESCEND_NEAR * len(level.samples)
 
 
 def search_index(vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray) -> SearchIndex:
@@ -187,7 +199,7 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     level = top
     for finer in reversed(index.levels[:start]):
         kept = None if allowed is None else allowed[finer.samples]
-        if len(level.near_indices) <= DESCEND_NEAR * len(level.samples) or (kept is not None and not kept.any()):
+        if not _descends(level) or (kept is not None and not kept.any()):
             break
         rows, refines = augmented(finer.samples), finer.refines
         first = _best_rows(rows, q, first, refines.indptr, refines.indices, kept)[0]

@@ -185,16 +185,10 @@ def bijective_vertex_maps(
     """Vertex maps (p2p_12 (n1,), p2p_21 (n2,)) of fm_12 (k2, k1) and fm_21 (k1, k2), each from one query in
     the embedding [usual ZoomOut term, bijectivity term]; evecs_1 (n1, k1), evecs_2 (n2, k2); the shapes' search
     indices (core.recovery; None: exhaustive)."""
-    return (bijective_vertex_map(fm_21, fm_12, evecs_2, evecs_1, w_bij, search_1=search_2),
-            bijective_vertex_map(fm_12, fm_21, evecs_1, evecs_2, w_bij, search_1=search_1))
-
-
-def bijective_vertex_map(
-    fm_12: np.ndarray, fm_21: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, w_bij: float = 1.0, *,
-    search_1: SearchIndex | None = None, rows_2: np.ndarray | None = None,
-) -> np.ndarray:
-    """p2p_21 (n2,) of bijective_vertex_maps alone, or (r,) at the vertices rows_2 (r,) of shape 2 only."""
     # the stacked embedding [Phi_1 C_12^T, sqrt(w) Phi_1 C_21] against queries [Phi_2, sqrt(w) Phi_2] is one search
     # in k dimensions, not 2 k (core.nn.stacked_search): half the products of the final dense recovery
     points_1, norms_1 = stacked_search([evecs_1 @ fm_12.T, evecs_1 @ fm_21], [1.0, w_bij])
-    return nearest_vertices(points_1, evecs_2 if rows_2 is None else evecs_2[rows_2], search_1, sq_norms=norms_1)
+    points_2, norms_2 = stacked_search([evecs_2 @ fm_21.T, evecs_2 @ fm_12], [1.0, w_bij])
+    p2p_21 = nearest_vertices(points_1, evecs_2, search_1, sq_norms=norms_1)
+    p2p_12 = nearest_vertices(points_2, evecs_1, search_2, sq_norms=norms_2)
+    return p2p_12, p2p_21

@@ -70,15 +70,18 @@ def test_the_cell_search_is_the_exhaustive_search(pair, k, noise, queries):
     assert all(ring[exact[q], found[q]] for q in off), "an answer lies beyond one ring of the exhaustive one"
 
 
-@pytest.fixture(scope="module")
-def dense_index(pair):
+@pytest.fixture(scope="module", params=[150, 300])
+def dense_index(pair, request):
     """The fixture's shape a as a mesh far denser than its samples (150 farthest points, ~130 vertices a cell: a
-    200k-vertex scan at the default 1500): a level of grid cells below them, reached by descending."""
+    200k-vertex scan at the default 1500; or 300 and 75 of them): a level of grid cells below them, and a search
+    that descends from its first level (150: to the grid; 300: a dense map starts at the 75 cells, the next to
+    finest, and descends to the 300)."""
     a = pair["a"]
-    index = search_index(a.vertices, a.faces, farthest_point_sampling(a.vertices, 150, seed=0))
+    index = search_index(a.vertices, a.faces, farthest_point_sampling(a.vertices, request.param, seed=0))
     grid, fps = index.levels[0], index.levels[1]
-    assert grid.grid and not fps.grid and len(fps.samples) == 150
-    assert len(fps.near_indices) > DESCEND_NEAR * len(fps.samples)
+    assert grid.grid and not any(level.grid for level in index.levels[1:]) and len(fps.samples) == request.param
+    coarsest = index.levels[-1]
+    assert len(coarsest.near_indices) > DESCEND_NEAR * len(coarsest.samples)
     assert abs(len(grid.samples) - len(a.vertices) / QUERIES_PER_CELL) < 0.15 * len(a.vertices) / QUERIES_PER_CELL
     return index
 
