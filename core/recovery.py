@@ -28,7 +28,7 @@ from .mesh import face_areas
 from .nn import BLOCK_ELEMENTS, augmented_points, augmented_queries, nearest_neighbors
 from .sampling import grid_samples
 
-QUERIES_PER_CELL = 16  # a search's level has about this many queries per cell (SearchIndex.level)
+QUERIES_PER_CELL = 16  # a search starts where about this many queries share a cell (SearchIndex.top)
 NEAR_RINGS = 2  # rings of cells around a query's nearest sample searched
 LEVEL_RATIO = 4  # cells of consecutive levels
 # a level of grid cells below the farthest-point ones where those hold more than this many times QUERIES_PER_CELL

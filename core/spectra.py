@@ -101,6 +101,7 @@ def _factor(A: sp.spmatrix) -> sla.SuperLU:
 # lambda_k / lambda_m sets how much the one inverse-iteration step gains on the top pairs)
 COARSE_PER_BUDGET = 4
 COARSE_PAIRS = 1.3
+SOLVE_BLOCK = 40  # right-hand sides of the full mesh's LU solved between two progress reports
 
 
 def coarse_space(L: sp.csr_matrix, vertices: np.ndarray, faces: np.ndarray, n_coarse: int) -> sp.csr_matrix:
@@ -150,8 +151,15 @@ def _solve_eigs_coarse(L: sp.csr_matrix, mass: np.ndarray, vertices: np.ndarray,
     evals_c, Y = sla.eigsh(L_c, k=m, M=M_c, sigma=sigma, which="LM", OPinv=op, tol=1e-8, v0=v0)
     tick(f"{m} coarse eigenpairs")
     # (L - sigma A)^-1 A X, each column rescaled by its coarse (lam - sigma) so that none dominates the Gram
-    X = _factor(L - sigma * sp.diags(mass)).solve(np.asfortranarray(mass[:, None] * (P @ Y))) * (evals_c - sigma)
-    tick("refined on the full mesh")
+    lu = _factor(L - sigma * sp.diags(mass))
+    tick("factorized on the full mesh")
+    rhs = mass[:, None] * (P @ Y)
+    X = np.empty_like(rhs)
+    # in blocks, each reported: at 200k vertices the m solves take ~7 s
+    for start in range(0, m, SOLVE_BLOCK):
+        X[:, start : start + SOLVE_BLOCK] = lu.solve(np.asfortranarray(rhs[:, start : start + SOLVE_BLOCK]))
+        tick(f"refined {min(m, start + SOLVE_BLOCK)} of {m} on the full mesh")
+    X *= evals_c - sigma
     evals, Z = sla_dense.eigh(X.T @ (L @ X), X.T @ (mass[:, None] * X), subset_by_index=[0, k - 1])
     return evals, X @ Z
 
