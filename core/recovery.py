@@ -34,9 +34,10 @@ LEVEL_RATIO = 4  # cells of consecutive levels
 # a level of grid cells below the farthest-point ones where those hold more than this many times QUERIES_PER_CELL
 # vertices (at 2: meshes of over 48k vertices at the default 1500 samples)
 FINE_RATIO = 2
-# a search descends to the next finer level while its cells' neighbourhoods hold more vertices than this on average
-# (meshes of up to ~40k vertices are searched as before: on a 20k mesh 1500 queries meet neighbourhoods of ~1000)
-DESCEND_NEAR = 1500
+# a search's cost in gathered rows: GROUP_ROWS a group of queries sharing a cell (the loop's own cost), one a row
+# gathered for it, PRODUCT_ROWS a product of a query and a row; it descends to the next finer level where that
+# costs under DESCEND_GAIN of finishing at this one (meshes of up to ~40k vertices are searched as before)
+GROUP_ROWS, PRODUCT_ROWS, DESCEND_GAIN = 128, 1 / 64, 0.8
 TOP_CELLS = 300  # the fewest cells a descending search starts from (SearchIndex.top)
 
 
@@ -70,9 +71,9 @@ class SearchIndex:
 
     A search compares its queries with every sample of one farthest-point level (``top``): few queries (the
     samples of an iteration) start coarse, many (a dense map) at the finest farthest-point level, so that about
-    QUERIES_PER_CELL share each cell and its neighbourhood is gathered once for them. While the neighbourhoods are
-    large (over DESCEND_NEAR vertices: a dense mesh) it descends: at each finer level the nearest of the samples in
-    the region the coarser cell covers. The answer is the nearest vertex in the last cell's neighbourhood.
+    QUERIES_PER_CELL share each cell and its neighbourhood is gathered once for them. While that pays (large
+    neighbourhoods: a dense mesh) it descends: at each finer level the nearest of the samples in the region the
+    coarser cell covers. The answer is the nearest vertex in the last cell's neighbourhood.
     """
 
     levels: tuple
@@ -83,20 +84,34 @@ class SearchIndex:
         the finest), moved where the search descends from it: to the first of at least TOP_CELLS cells if it has
         fewer (a coarser level's nearest sample is no guide to the finer cells: on a 20k mesh, 75 cells put 0.1 %
         of a dense map's answers beyond a ring of the exhaustive ones), and from the finest to the next coarser
-        where a grid level lies below (descending through the finest costs ~80 comparisons a query, not 1500)."""
+        (of at least TOP_CELLS) where a grid level lies below and the search would descend from there (through the
+        finest at ~80 comparisons a query, not 1500)."""
         sampled = [a for a, level in enumerate(self.levels) if not level.grid]
         top = next((a for a in reversed(sampled) if len(self.levels[a].samples) * QUERIES_PER_CELL >= n_queries),
                    sampled[0])
         if top == sampled[0] and self.levels[0].grid and len(sampled) > 1:
-            top = sampled[1]
-        while top != sampled[0] and len(self.levels[top].samples) < TOP_CELLS and _descends(self.levels[top]):
+            coarser = self.levels[sampled[1]]
+            if len(coarser.samples) >= TOP_CELLS and _descends(coarser, self.levels[top], n_queries):
+                top = sampled[1]
+        while top != sampled[0] and len(self.levels[top].samples) < TOP_CELLS and _descends(
+                self.levels[top], self.levels[top - 1], n_queries):
             top = sampled[sampled.index(top) - 1]
         return top
 
 
-def _descends(level: CellLevel) -> bool:
-    """Whether a search goes on to a finer level from this one (neighbourhoods over DESCEND_NEAR vertices)."""
-    return len(level.near_indices) > DESCEND_NEAR * len(level.samples)
+def _descends(level: CellLevel, finer: CellLevel, m: int) -> bool:
+    """Whether m queries at level are searched faster by going on to the finer level (the cost model above)."""
+    c = len(level.samples)
+    groups = c * -np.expm1(-m / c)  # the cells that m queries spread over c occupy
+    step = len(finer.refines.indices) / c
+    return groups * (GROUP_ROWS + step) + PRODUCT_ROWS * m * step + _finish_cost(finer, m) < (
+        DESCEND_GAIN * _finish_cost(level, m))
+
+
+def _finish_cost(level: CellLevel, m: int) -> float:
+    c = len(level.samples)
+    near = len(level.near_indices) / c
+    return c * -np.expm1(-m / c) * (GROUP_ROWS + near) + PRODUCT_ROWS * m * near
 
 
 def search_index(vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray) -> SearchIndex:
@@ -199,7 +214,7 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     level = top
     for finer in reversed(index.levels[:start]):
         kept = None if allowed is None else allowed[finer.samples]
-        if not _descends(level) or (kept is not None and not kept.any()):
+        if not _descends(level, finer, len(queries)) or (kept is not None and not kept.any()):
             break
         rows, refines = augmented(finer.samples), finer.refines
         first = _best_rows(rows, q, first, refines.indptr, refines.indices, kept)[0]

@@ -14,7 +14,7 @@ from core.maps import fm_from_p2p
 from core.nn import nearest_neighbors, stacked_search
 from core.pairmaps import prepare_shape
 from core.pairwise import shape_sampling
-from core.recovery import DESCEND_NEAR, NEAR_RINGS, QUERIES_PER_CELL, nearest_vertices, search_index
+from core.recovery import NEAR_RINGS, QUERIES_PER_CELL, nearest_vertices, search_index
 from core.sampling import farthest_point_sampling
 from core.settings import Settings
 from core.synthetic import make_pair
@@ -81,7 +81,7 @@ def dense_index(pair, request):
     grid, fps = index.levels[0], index.levels[1]
     assert grid.grid and not any(level.grid for level in index.levels[1:]) and len(fps.samples) == request.param
     coarsest = index.levels[-1]
-    assert len(coarsest.near_indices) > DESCEND_NEAR * len(coarsest.samples)
+    assert len(coarsest.near_indices) > 2000 * len(coarsest.samples)  # a dense map descends from there
     assert abs(len(grid.samples) - len(a.vertices) / QUERIES_PER_CELL) < 0.15 * len(a.vertices) / QUERIES_PER_CELL
     return index
 
