@@ -35,8 +35,8 @@ LEVEL_RATIO = 4  # cells of consecutive levels
 # vertices (at 2: meshes of over 48k vertices at the default 1500 samples)
 FINE_RATIO = 2
 # a search's cost in gathered rows: GROUP_ROWS a group of queries sharing a cell (the loop's own cost), one a row
-# gathered for it, PRODUCT_ROWS a product of a query and a row; it descends to the next finer level where that
-# costs under DESCEND_GAIN of finishing at this one (meshes of up to ~40k vertices are searched as before)
+# gathered for it, PRODUCT_ROWS a product of a query and a row; on a dense mesh's index it descends to the next
+# finer level where that costs under DESCEND_GAIN of finishing at this one
 GROUP_ROWS, PRODUCT_ROWS, DESCEND_GAIN = 128, 1 / 64, 0.8
 TOP_CELLS = 300  # the fewest cells a descending search starts from (SearchIndex.top)
 
@@ -80,22 +80,24 @@ class SearchIndex:
     n: int
 
     def top(self, n_queries: int) -> int:
-        """Position of the coarsest farthest-point level with at least n_queries / QUERIES_PER_CELL cells (else
-        the finest), moved where the search descends from it: to the first of at least TOP_CELLS cells if it has
-        fewer (a coarser level's nearest sample is no guide to the finer cells: on a 20k mesh, 75 cells put 0.1 %
-        of a dense map's answers beyond a ring of the exhaustive ones), and from the finest to the next coarser
-        (of at least TOP_CELLS) where a grid level lies below and the search would descend from there (through the
-        finest at ~80 comparisons a query, not 1500)."""
+        """Position of the coarsest farthest-point level with at least n_queries / QUERIES_PER_CELL cells, else of
+        the finest. On a dense mesh's index (a grid level below) moved where the search descends from it: to the
+        first of at least TOP_CELLS cells if it has fewer (a coarser level's nearest sample is no guide to the finer
+        cells: on a 20k mesh, 75 cells put 0.1 % of a dense map's answers beyond a ring of the exhaustive ones),
+        and from the finest to the next coarser (of at least TOP_CELLS) where the search would descend from there
+        (through the finest at ~80 comparisons a query instead of 1500, whether or not it goes on to the grid)."""
         sampled = [a for a, level in enumerate(self.levels) if not level.grid]
         top = next((a for a in reversed(sampled) if len(self.levels[a].samples) * QUERIES_PER_CELL >= n_queries),
                    sampled[0])
-        if top == sampled[0] and self.levels[0].grid and len(sampled) > 1:
+        if not self.levels[0].grid:
+            return top
+        if top == sampled[0] and len(sampled) > 1:
             coarser = self.levels[sampled[1]]
             if len(coarser.samples) >= TOP_CELLS and _descends(coarser, self.levels[top], n_queries):
                 top = sampled[1]
         while top != sampled[0] and len(self.levels[top].samples) < TOP_CELLS and _descends(
                 self.levels[top], self.levels[top - 1], n_queries):
-            top = sampled[sampled.index(top) - 1]
+            top -= 1
         return top
 
 
@@ -181,10 +183,12 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     points : (N, d) the embedding of a shape's vertices; queries : (m, d); index : that shape's SearchIndex, or
     None for the exhaustive search; allowed : optional (N,) bool, the only vertices that may be answers; sq_norms :
     optional (N,) values taking the place of the rows' squared norms (core.nn.stacked_search).
-    With an index, each query is compared with the samples of a level's cells, then with the vertices near its
-    nearest sample (and near its second nearest where that lies apart). On the chain's embeddings (k >= 60) the
-    answer is the exhaustive one for >= 99.99 % of the queries (tests/test_recovery.py); at k = 30, for 99.2 %:
-    there the exhaustive answer of 0.8 % of the vertices jumps between two regions embedded alike.
+    With an index, each query is compared with the samples of a level's cells (SearchIndex.top), on a dense
+    mesh's index descends to finer cells, then is compared with the vertices near its nearest sample (and near its
+    second nearest where that lies apart). On the chain's embeddings (k >= 60) the answer is the exhaustive one
+    for >= 99.97 % of the queries (tests/test_recovery.py; a generated pair of 20k vertices and one of 200k); at
+    k = 30, for 99.2 % on 20k vertices and 97.6 % of a dense map on 200k: there the exhaustive answer jumps
+    between two regions embedded alike.
     """
     if allowed is not None and not allowed.any():
         allowed = None
@@ -196,6 +200,8 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     if points.ndim != 2 or queries.ndim != 2 or points.shape[1] != queries.shape[1] or len(points) != index.n:
         raise ValueError(f"points {points.shape} (an index of {index.n} vertices) and queries {queries.shape} must be "
                          f"2-D with equal widths")
+    if not len(queries):
+        return np.empty(0, dtype=np.int64)
     q = augmented_queries(queries)
     start = index.top(len(queries))
     top = index.levels[start]
@@ -210,21 +216,25 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     # a query whose second nearest sample lies beyond the first one's neighbourhood sits between two regions
     # of the shape that embed alike (a near-symmetry): its answer may be in either, so both are searched
     far = np.flatnonzero(~np.asarray(top.reach[first, second]).ravel())
-    second = second[far]
+    second, q_far = second[far], q[far]
     level = top
-    for finer in reversed(index.levels[:start]):
+    # only a dense mesh's index descends: a mesh of at most FINE_RATIO x QUERIES_PER_CELL vertices a sample is
+    # searched at its top level, as before the grid levels
+    for finer in reversed(index.levels[:start] if index.levels[0].grid else ()):
+        if not _descends(level, finer, len(queries)):
+            break
         kept = None if allowed is None else allowed[finer.samples]
-        if not _descends(level, finer, len(queries)) or (kept is not None and not kept.any()):
+        if kept is not None and not kept.any():
             break
         rows, refines = augmented(finer.samples), finer.refines
         first = _best_rows(rows, q, first, refines.indptr, refines.indices, kept)[0]
-        second = _best_rows(rows, q[far], second, refines.indptr, refines.indices, kept)[0]
+        second = _best_rows(rows, q_far, second, refines.indptr, refines.indices, kept)[0]
         level = finer
     rows = augmented(level.order)
     kept = None if allowed is None else allowed[level.order]
     found, score = _best_rows(rows, q, first, level.near_indptr, level.near_indices, kept)
     if len(far):
-        other, other_score = _best_rows(rows, q[far], second, level.near_indptr, level.near_indices, kept)
+        other, other_score = _best_rows(rows, q_far, second, level.near_indptr, level.near_indices, kept)
         better = other_score > score[far]
         found[far[better]] = other[better]
     return level.order[found]

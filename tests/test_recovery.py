@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
-from core import match_pair
+from core import match_pair, recovery
 from core.evaluate import mean_geodesic_error
 from core.maps import fm_from_p2p
 from core.nn import nearest_neighbors, stacked_search
@@ -73,36 +73,73 @@ def test_the_cell_search_is_the_exhaustive_search(pair, k, noise, queries):
 @pytest.fixture(scope="module", params=[150, 300])
 def dense_index(pair, request):
     """The fixture's shape a as a mesh far denser than its samples (150 farthest points, ~130 vertices a cell: a
-    200k-vertex scan at the default 1500; or 300 and 75 of them): a level of grid cells below them, and a search
-    that descends from its first level (150: to the grid; 300: a dense map starts at the 75 cells, the next to
-    finest, and descends to the 300)."""
+    200k-vertex scan at the default 1500; or 300 and 75 of them), so with a level of grid cells below them."""
     a = pair["a"]
     index = search_index(a.vertices, a.faces, farthest_point_sampling(a.vertices, request.param, seed=0))
     grid, fps = index.levels[0], index.levels[1]
     assert grid.grid and not any(level.grid for level in index.levels[1:]) and len(fps.samples) == request.param
-    coarsest = index.levels[-1]
-    assert len(coarsest.near_indices) > 2000 * len(coarsest.samples)  # a dense map descends from there
     assert abs(len(grid.samples) - len(a.vertices) / QUERIES_PER_CELL) < 0.15 * len(a.vertices) / QUERIES_PER_CELL
     return index
 
 
+def _final_levels(monkeypatch, index):
+    """Record, for each search, the level whose neighbourhoods its answers were read from (the last _best_rows call
+    on near_indptr arrays)."""
+    used = []
+    original = recovery._best_rows
+
+    def spy(rows, q, cells, indptr, indices, kept):
+        for a, level in enumerate(index.levels):
+            if indptr is level.near_indptr:
+                used.append(a)
+        return original(rows, q, cells, indptr, indices, kept)
+
+    monkeypatch.setattr(recovery, "_best_rows", spy)
+    return used
+
+
 @pytest.mark.parametrize("k, noise", [(60, 0.0), (100, 0.3)])
 @pytest.mark.parametrize("queries", ["every vertex", "samples"])
-def test_the_descending_search_of_a_dense_mesh_is_the_exhaustive_search(pair, dense_index, k, noise, queries):
-    """>= 99 % of the answers are the exhaustive search's, the others one ring from it, when the search descends
-    from large farthest-point cells to the grid cells, for a dense map and for 1500 queries."""
+def test_the_descending_search_of_a_dense_mesh_is_the_exhaustive_search(pair, dense_index, k, noise, queries,
+                                                                       monkeypatch):
+    """>= 99 % of the answers are the exhaustive search's, the others one ring from it, on a dense mesh's index,
+    for a dense map and for 1500 queries, and restricted to allowed vertices; with 150 samples the dense map is
+    read from the grid cells (it descended), with 300 from their cells (75 are too few to start from)."""
     points, queried = _embeddings(pair, k, noise)
     if queries == "samples":
         queried = queried[np.random.default_rng(1).choice(len(queried), 1500, replace=False)]
-    exact = nearest_neighbors(points, queried)
+    used = _final_levels(monkeypatch, dense_index)
     found = nearest_vertices(points, queried, dense_index)
+    if queries == "every vertex":
+        assert set(used) == ({0} if len(dense_index.levels[1].samples) == 150 else {1})
+    exact = nearest_neighbors(points, queried)
     same = found == exact
     assert same.mean() >= 0.99, f"{same.mean():.4f} of the answers are the exhaustive search's"
     ring = _ring(pair["a"].faces, len(points))
     assert all(ring[exact[q], found[q]] for q in np.flatnonzero(~same)), "an answer beyond one ring"
-    allowed = pair["a"].vertices[:, 0] > np.median(pair["a"].vertices[:, 0])
-    kept = nearest_vertices(points, queried, dense_index, allowed)
-    assert allowed[kept].all()
+    if queries == "every vertex":  # the queries whose true image lies in the allowed half
+        allowed = pair["a"].vertices[:, 0] > np.median(pair["a"].vertices[:, 0])
+        inside = queried[allowed[pair["truth_ba"]]]
+        kept = nearest_vertices(points, inside, dense_index, allowed)
+        ids = np.flatnonzero(allowed)
+        assert allowed[kept].all()
+        assert (kept == ids[nearest_neighbors(points[ids], inside)]).mean() >= 0.99
+
+
+@pytest.mark.parametrize("m", [0, 100, 1500, 20000])
+def test_an_index_without_grid_cells_is_searched_at_its_top_level(pair, m, monkeypatch):
+    """A mesh of at most FINE_RATIO x QUERIES_PER_CELL vertices a sample (here 20k at 1500) never descends: the
+    answers come from the neighbourhoods of the level whose cells hold ~QUERIES_PER_CELL of the queries, the
+    coarsest for few, the finest for a dense map."""
+    index = pair["index_a"]
+    points, queried = _embeddings(pair, 60, 0.0)
+    used = _final_levels(monkeypatch, index)
+    found = nearest_vertices(points, queried[:m], index)
+    assert found.shape == (m,)
+    expected = next((a for a in reversed(range(len(index.levels)))
+                     if len(index.levels[a].samples) * QUERIES_PER_CELL >= m), 0)
+    assert index.top(m) == expected
+    assert set(used) <= {expected}
 
 
 def test_a_finer_level_refines_each_coarser_cell_into_the_cells_whose_sample_it_reaches(dense_index):
