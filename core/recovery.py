@@ -104,16 +104,16 @@ class SearchIndex:
 def _descends(level: CellLevel, finer: CellLevel, m: int) -> bool:
     """Whether m queries at level are searched faster by going on to the finer level (the cost model above)."""
     c = len(level.samples)
-    groups = c * -np.expm1(-m / c)  # the cells that m queries spread over c occupy
-    step = len(finer.refines.indices) / c
-    return groups * (GROUP_ROWS + step) + PRODUCT_ROWS * m * step + _finish_cost(finer, m) < (
-        DESCEND_GAIN * _finish_cost(level, m))
+    step = _cost(level, m, len(finer.refines.indices) / c)
+    return step + _cost(finer, m, len(finer.near_indices) / len(finer.samples)) < (
+        DESCEND_GAIN * _cost(level, m, len(level.near_indices) / c))
 
 
-def _finish_cost(level: CellLevel, m: int) -> float:
+def _cost(level: CellLevel, m: int, rows: float) -> float:
+    """The cost of comparing m queries at level with ``rows`` rows a cell: the cells the queries occupy (m spread
+    over c), each a group, and every query's products."""
     c = len(level.samples)
-    near = len(level.near_indices) / c
-    return c * -np.expm1(-m / c) * (GROUP_ROWS + near) + PRODUCT_ROWS * m * near
+    return c * -np.expm1(-m / c) * (GROUP_ROWS + rows) + PRODUCT_ROWS * m * rows
 
 
 def search_index(vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray) -> SearchIndex:
