@@ -10,7 +10,10 @@ one bench/collection.py uses (a ball of the same share of the reference's area a
 Scores, on the truth rows only (every `--every`-th), geodesic on one reference mesh for both runs (the subdivided
 one where the reference is subdivided: the unsubdivided run's images are its original vertices), / sqrt(area):
 all-vertex and ROI errors (truth rows whose reference vertex lies in the unsubdivided ROI) of the pairwise,
-groupwise and roi stages, mean over instances.
+groupwise and roi stages, mean over instances. Where the reference itself is subdivided (the cats) also the
+subdivided run's errors with each image moved to the nearest original reference vertex: the unsubdivided run's
+images can only be original vertices, so a truth row scores 0 there for any image within about half an original
+edge, which the subdivided run's images (16 times denser) do not get.
 Targets: the subdivided run's errors <= 1.05 x the unsubdivided run's (each stage, all and ROI); a subdivided
 PFARM subject refined (spectra and the roi stage's maps included) in < 2 min. Printed, not asserted.
 
@@ -25,6 +28,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
@@ -49,32 +53,40 @@ def subdivided(shape):
     return (vertices, faces), times
 
 
-def score(col, result, scoring_reference, roi_rows, every, method):
+def score(col, result, scoring_reference, roi_rows, every, method, snap=None):
     """{stage: {"all", "roi"}}: mean over instances of the geodesic error on scoring_reference (V, F) / sqrt(area)
     of vertex_map(i, 0, stage) at the truth rows; roi_rows (N_0,) bool: the reference vertices whose rows count
-    as ROI rows. Every (truth, image) pair of every stage goes to the geodesic solver at once, so that each truth
-    vertex is solved once (its row cache holds 400 rows of an 80k-vertex mesh)."""
+    as ROI rows. snap: optional n; then (errors, snapped errors), the second with each image moved to the nearest
+    of the reference's first n vertices (its original ones). Every (truth, image) pair of every stage, snapped
+    ones included, goes to the geodesic solver at once, so that each truth vertex is solved once (its row cache
+    holds 400 rows of an 80k-vertex mesh)."""
     V0, F0 = scoring_reference
     sqrt_area = normalization_scale(V0, F0, "sqrt_area")
     instances = [i for i in range(1, len(col.shapes)) if i not in result.failed]
+    variants = ("plain",) if snap is None else ("plain", "snapped")
+    originals = None if snap is None else cKDTree(V0[:snap])
     keys, truths, images = [], [], []
     for stage in STAGES:
         for i in instances:
             rows_i, truth_0 = (r[::every] for r in col.truth(i))
-            keys.append((stage, i, len(truth_0)))
-            truths.append(truth_0)
-            images.append(result.vertex_map(i, 0, stage=stage)[rows_i])
+            image = result.vertex_map(i, 0, stage=stage)[rows_i]
+            for variant in variants:
+                keys.append((variant, stage, len(truth_0)))
+                truths.append(truth_0)
+                images.append(image if variant == "plain" else originals.query(V0[image])[1])
     dist = pointwise_geodesic_error(V0, F0, np.concatenate(images), np.concatenate(truths), normalize=None,
                                     method=method) / sqrt_area
-    out = {stage: {"all": [], "roi": []} for stage in STAGES}
+    out = {variant: {stage: {"all": [], "roi": []} for stage in STAGES} for variant in variants}
     start = 0
-    for (stage, _, m), truth_0 in zip(keys, truths, strict=True):
+    for (variant, stage, m), truth_0 in zip(keys, truths, strict=True):
         d, inside = dist[start : start + m], roi_rows[truth_0]
         start += m
-        out[stage]["all"].append(float(d.mean()))
+        out[variant][stage]["all"].append(float(d.mean()))
         if inside.any():
-            out[stage]["roi"].append(float(d[inside].mean()))
-    return {stage: {c: float(np.mean(v)) if v else None for c, v in columns.items()} for stage, columns in out.items()}
+            out[variant][stage]["roi"].append(float(d[inside].mean()))
+    means = [{stage: {c: float(np.mean(v)) if v else None for c, v in columns.items()}
+              for stage, columns in out[variant].items()} for variant in variants]
+    return means[0] if snap is None else tuple(means)
 
 
 def run(col, every, method):
@@ -98,10 +110,17 @@ def run(col, every, method):
         variant.shapes = shapes
         V, F = shapes[0]
         result, wall = run_ours(variant, ball_roi_faces(V, F, col.roi_center, col.roi_area), col.settings)
-        errors = score(variant, result, scoring_reference, roi_rows, every, method)
+        # the unsubdivided run can only hit original vertices, where a truth row scores 0 for any image within half
+        # an original edge; the same rounding of the subdivided run's images tells that apart from accuracy
+        snap = len(V0) if name == "subdivided" and len(scoring_reference[0]) > len(V0) else None
+        errors = score(variant, result, scoring_reference, roi_rows, every, method, snap)
         timings = {k: float(v) for k, v in result.diagnostics["timings"].items()}
         failed = {col.names[i]: reason for i, reason in result.failed.items()}
-        record[name] = {"wall": wall, "timings": timings, "errors": errors, "failed": failed}
+        record[name] = {"wall": wall, "timings": timings, "failed": failed}
+        if snap is None:
+            record[name]["errors"] = errors
+        else:
+            record[name]["errors"], record[name]["errors_snapped"] = errors
         print(f"{name}: {wall:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + ")", flush=True)
         for shape, reason in failed.items():
             print(f"  not refined: {shape}: {reason}", flush=True)
@@ -128,6 +147,17 @@ def run(col, every, method):
             cells.append(f"{column} {coarse:.4f} -> {fine_error:.4f}" if coarse is not None and fine_error is not None
                          else f"{column} -")
         print(f"  {stage:<10}" + "   ".join(cells))
+    snapped = record["subdivided"].get("errors_snapped")
+    if snapped is not None:
+        print(f"{col.key}: the subdivided run's images snapped to the reference's original vertices (the unsubdivided "
+              f"run's image set), not a target")
+        for stage in STAGES:
+            cells = []
+            for column in ("all", "roi"):
+                value, coarse = snapped[stage][column], record["unsubdivided"]["errors"][stage][column]
+                if value is not None:
+                    cells.append(f"{column} {value:.4f}" + (f" ({value / coarse:.3f} x)" if coarse else ""))
+            print(f"  {stage:<10}" + "   ".join(cells))
     for key, t in targets.items():
         if key == "time":
             print(f"target {col.key}: subdivided run {t['seconds']:.0f} s < {PFARM_SECONDS_TARGET:.0f} s : "

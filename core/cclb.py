@@ -393,12 +393,14 @@ def _embed(basis: np.ndarray, latent: np.ndarray, basis_name: str, latent_name: 
     return basis[:, : latent.shape[0]] @ latent
 
 
-def latent_p2p(emb_i: np.ndarray, emb_j: np.ndarray, search_j: SearchIndex | None = None) -> np.ndarray:
+def latent_p2p(emb_i: np.ndarray, emb_j: np.ndarray, search_j: SearchIndex | None = None, *,
+               sharp: bool = False) -> np.ndarray:
     """Vertex map i -> j from latent embeddings (dossier §15): p2p_ij (N_i,) int64 with values in [0, N_j).
 
     emb_i : (N_i, d), emb_j : (N_j, d); each vertex of i gets the vertex of j with the nearest embedding;
-    search_j : j's search index (core.recovery; None: the exhaustive search).
+    search_j : j's search index (core.recovery; None: the exhaustive search); sharp : the embeddings hold
+    localized harmonics (the roi stage; core.recovery.nearest_vertices).
     """
     if emb_i.ndim != 2 or emb_j.ndim != 2 or emb_i.shape[1] != emb_j.shape[1]:
         raise NetworkError(f"latent_p2p: emb_i {emb_i.shape} and emb_j {emb_j.shape} must be 2-D of equal width")
-    return nearest_vertices(emb_j, emb_i, search_j)
+    return nearest_vertices(emb_j, emb_i, search_j, sharp=sharp)

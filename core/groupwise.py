@@ -129,7 +129,7 @@ def consistent_zoomout(
         # every vertex's embedding, one shape at a time in float32 (what the search compares in): a collection of
         # 200k-vertex scans holds them all at once
         emb_all = [_embedding(evecs[i][:, :k], cclb.Y[i], local, Z, beta, i) for i in range(n)]
-        maps = _images(maps, emb, emb_all, searches or [None] * n)
+        maps = _images(maps, emb, emb_all, searches or [None] * n, sharp=local is not None)
         if progress is not None:
             progress(k)
     return ConsistentMaps(cclb.Y, Z, sizes[-1], list(sizes), maps, cclb, local_cclb)
@@ -145,14 +145,15 @@ def _embedding(evecs: np.ndarray, y: np.ndarray, local: LocalBasis | None, Z: di
     return emb.astype(np.float32)
 
 
-def _images(maps: dict, emb: list, emb_all: list, searches: list) -> dict:
+def _images(maps: dict, emb: list, emb_all: list, searches: list, sharp: bool = False) -> dict:
     """{(i, j): (s_i,) the vertex of j nearest to each sample of i in the embeddings}, the edges into one shape
-    searched together (one pass over that shape's vertices serves them all)."""
+    searched together (one pass over that shape's vertices serves them all); sharp : the roi stage's embeddings
+    (core.recovery.nearest_vertices)."""
     out, groups = {}, {}
     for i, j in maps:
         groups.setdefault(j, []).append(i)
     for j, sources in groups.items():
-        found = nearest_vertices(emb_all[j], np.vstack([emb[i] for i in sources]), searches[j])
+        found = nearest_vertices(emb_all[j], np.vstack([emb[i] for i in sources]), searches[j], sharp=sharp)
         for i, part in zip(sources, np.split(found, np.cumsum([len(emb[i]) for i in sources])[:-1]), strict=True):
             out[(i, j)] = part
     return {e: out[e] for e in maps}

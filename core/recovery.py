@@ -79,14 +79,18 @@ class SearchIndex:
     levels: tuple
     n: int
 
-    def top(self, n_queries: int) -> int:
+    def top(self, n_queries: int, sharp: bool = False) -> int:
         """Position of the coarsest farthest-point level with at least n_queries / QUERIES_PER_CELL cells, else of
-        the finest. On a dense mesh's index (a grid level below) moved where the search descends from it: to the
-        first of at least TOP_CELLS cells if it has fewer (a coarser level's nearest sample is no guide to the finer
-        cells: on a 20k mesh, 75 cells put 0.1 % of a dense map's answers beyond a ring of the exhaustive ones),
-        and from the finest to the next coarser (of at least TOP_CELLS) where the search would descend from there
-        (through the finest at ~80 comparisons a query instead of 1500, whether or not it goes on to the grid)."""
+        the finest; always of the finest for a ``sharp`` embedding (see nearest_vertices: the search starts there
+        and may still descend to the grid cells). On a dense mesh's index
+        (a grid level below) moved where the search descends from it: to the first of at least TOP_CELLS cells if
+        it has fewer (a coarser level's nearest sample is no guide to the finer cells: on a 20k mesh, 75 cells put
+        0.1 % of a dense map's answers beyond a ring of the exhaustive ones), and from the finest to the next
+        coarser (of at least TOP_CELLS) where the search would descend from there (through the finest at ~80
+        comparisons a query instead of 1500, whether or not it goes on to the grid)."""
         sampled = [a for a, level in enumerate(self.levels) if not level.grid]
+        if sharp:
+            return sampled[0]
         top = next((a for a in reversed(sampled) if len(self.levels[a].samples) * QUERIES_PER_CELL >= n_queries),
                    sampled[0])
         if not self.levels[0].grid:
@@ -177,12 +181,18 @@ def _refines(level: CellLevel, coarser: CellLevel | None) -> sp.csr_matrix | Non
 
 
 def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex | None,
-                     allowed: np.ndarray | None = None, *, sq_norms: np.ndarray | None = None) -> np.ndarray:
+                     allowed: np.ndarray | None = None, *, sq_norms: np.ndarray | None = None,
+                     sharp: bool = False) -> np.ndarray:
     """(m,) for each query row the vertex whose row of points is nearest.
 
     points : (N, d) the embedding of a shape's vertices; queries : (m, d); index : that shape's SearchIndex, or
     None for the exhaustive search; allowed : optional (N,) bool, the only vertices that may be answers; sq_norms :
-    optional (N,) values taking the place of the rows' squared norms (core.nn.stacked_search).
+    optional (N,) values taking the place of the rows' squared norms (core.nn.stacked_search); sharp : the
+    embedding varies faster than a coarse cell somewhere, as the roi stage's does inside the ROI (its localized
+    harmonics hold K' functions on a few percent of the area): the search then starts at the finest
+    farthest-point cells whatever the number of queries. From 375 or 93 cells the nearest sample of a query in the
+    ROI was a wrong region for 30 % of the truth rows of a subdivided TOSCA cat (80k vertices; ROI error 0.18
+    against 0.009 exhaustive), from the 1500 none.
     With an index, each query is compared with the samples of a level's cells (SearchIndex.top), on a dense
     mesh's index descends to finer cells, then is compared with the vertices near its nearest sample (and near its
     second nearest where that lies apart). On the chain's embeddings (k >= 60) the answer is the exhaustive one
@@ -203,11 +213,11 @@ def nearest_vertices(points: np.ndarray, queries: np.ndarray, index: SearchIndex
     if not len(queries):
         return np.empty(0, dtype=np.int64)
     q = augmented_queries(queries)
-    start = index.top(len(queries))
+    start = index.top(len(queries), sharp)
     top = index.levels[start]
     samples = top.samples if allowed is None else top.samples[allowed[top.samples]]
     if len(samples) < 2:
-        return nearest_vertices(points, queries, None, allowed, sq_norms=sq_norms)
+        return nearest_vertices(points, queries, None, allowed, sq_norms=sq_norms, sharp=sharp)
 
     def augmented(ids):
         return augmented_points(points[ids], None if sq_norms is None else sq_norms[ids])

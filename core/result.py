@@ -127,7 +127,8 @@ class CollectionResult:
             return maps[(i, j)]
         if stage in self._embeddings:
             emb = self._embeddings[stage]
-            maps[(i, j)] = latent_map(emb[i], emb[j], *self._latent_limits(i, j, stage), self._search(j))
+            maps[(i, j)] = latent_map(emb[i], emb[j], *self._latent_limits(i, j, stage), self._search(j),
+                                      sharp=stage == "roi")
             return maps[(i, j)]
         if 0 not in (i, j):
             name_i, name_j = self.names[self._order[i]], self.names[self._order[j]]
@@ -187,7 +188,8 @@ class CollectionResult:
             if stage in self._embeddings and a != b and (a, b) not in self._maps[stage]:
                 remote.append((i, j, stage))
                 limits = self._latent_limits(a, b, stage)
-                tasks.append(Task(latent_map, (embedding(stage, a), embedding(stage, b), *limits, self._search(b)),
+                tasks.append(Task(latent_map, (embedding(stage, a), embedding(stage, b), *limits, self._search(b),
+                                               stage == "roi"),
                                   f"map-{stage}-{i}-{j}", f"{stage} map {self.names[i]} -> {self.names[j]}"))
         handles = dict(zip(remote, runner.run(tasks, progress), strict=True))
         for i, j, stage in requests:
@@ -230,13 +232,13 @@ class CollectionResult:
 
 
 def latent_map(emb_i: np.ndarray, emb_j: np.ndarray, rows: np.ndarray | None = None, images: np.ndarray | None = None,
-               search_j=None) -> np.ndarray:
+               search_j=None, sharp: bool = False) -> np.ndarray:
     """(n_i,) vertex map i -> j (clean meshes) from the latent embeddings emb_i (n_i, d), emb_j (n_j, d).
 
     rows (r,) of i take the given images (r,) instead of their latent ones (kept pairwise images, landmarks);
-    search_j : j's search index (core.recovery) or None.
+    search_j : j's search index (core.recovery) or None; sharp : the roi stage's embeddings (core.cclb.latent_p2p).
     """
-    image = latent_p2p(emb_i, emb_j, search_j)
+    image = latent_p2p(emb_i, emb_j, search_j, sharp=sharp)
     if rows is not None:
         image[rows] = images
     return image

@@ -8,6 +8,8 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+BALL_POINTS = 16_384  # fewer points than this are updated whole: the KD-tree's ball queries cost more there
+
 
 def farthest_point_sampling(points: np.ndarray, n_samples: int, *, seed: int = 0) -> np.ndarray:
     """Indices (min(n_samples, n),) of a Euclidean farthest-point sample of points (n, d), seeded start."""
@@ -16,22 +18,38 @@ def farthest_point_sampling(points: np.ndarray, n_samples: int, *, seed: int = 0
         return np.arange(n)
     # columns as separate arrays: the per-sample update is then plain element-wise arithmetic; as a (n, d) @ (d,)
     # product it went to a threaded BLAS gemv whose start-up cost dominates (25x slower on 2 busy cores)
-    cols = [np.ascontiguousarray(c) for c in np.asarray(points, dtype=np.float64).T]
+    points = np.asarray(points, dtype=np.float64)
+    cols = [np.ascontiguousarray(c) for c in points.T]
+    tree = None
     chosen = np.empty(n_samples, dtype=np.int64)
     chosen[0] = np.random.default_rng(seed).integers(n)
     dist = _squared_distance(cols, chosen[0])
     for i in range(1, n_samples):
         c = int(np.argmax(dist))
         chosen[i] = c
-        np.minimum(dist, _squared_distance(cols, c), out=dist)
+        if tree is None:
+            nearer = _squared_distance(cols, c)
+            if n >= BALL_POINTS and np.count_nonzero(nearer < dist) < n // 16 and np.isfinite(points).all():
+                tree = cKDTree(points)
+            np.minimum(dist, nearer, out=dist)
+            continue
+        # only points nearer to c than dist[c], the largest distance left, can get nearer: on a surface evenly
+        # sampled, ~n / i of them once the sample is past its first points, so the whole sample costs O(n log s)
+        # instead of O(n s) (a generated 200k-vertex mesh, 1500 samples: 4.1-4.6 -> 0.34-0.42 s on a busy machine;
+        # 50k: 0.7 -> 0.1 s). The ball is a little wider than that, so rounding loses none: the same samples.
+        near = np.asarray(tree.query_ball_point(points[c], math.sqrt(dist[c]) * (1 + 1e-9), return_sorted=False),
+                          dtype=np.int64)
+        dist[near] = np.minimum(dist[near], _squared_distance(cols, c, near))
     return chosen
 
 
-def _squared_distance(cols: list, c: int) -> np.ndarray:
-    """(n,) squared Euclidean distances from point c to every point, the points given as d columns (n,)."""
-    out = np.square(cols[0] - cols[0][c])
-    for col in cols[1:]:
-        out += np.square(col - col[c])
+def _squared_distance(cols: list, c: int, rows: np.ndarray | None = None) -> np.ndarray:
+    """Squared Euclidean distances from point c to every point ((n,)) or to the points rows ((r,)), the points given
+    as d columns (n,)."""
+    part = [col if rows is None else col[rows] for col in cols]
+    out = np.square(part[0] - cols[0][c])
+    for col, whole in zip(part[1:], cols[1:], strict=True):
+        out += np.square(col - whole[c])
     return out
 
 

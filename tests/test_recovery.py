@@ -126,6 +126,29 @@ def test_the_descending_search_of_a_dense_mesh_is_the_exhaustive_search(pair, de
         assert (kept == ids[nearest_neighbors(points[ids], inside)]).mean() >= 0.99
 
 
+def test_a_sharp_embedding_is_searched_from_the_finest_cells(pair):
+    """An embedding that varies faster in one region (as the roi stage's localized harmonics do in the ROI; here
+    its 40 highest frequencies amplified up to 5x, falling to 1x at the rim of a ball of ~10 % of the area): from
+    the finest farthest-point cells (sharp=True) the answers of ~1200 queries, over half of them in the ball, are
+    the exhaustive ones (from the 93 cells their number would otherwise start at, 97.7 % of those in the ball
+    were, when this test was written)."""
+    points, queried = _embeddings(pair, 100, 0.0)
+    a = pair["a"].vertices
+    ball = np.clip(1.0 - np.linalg.norm(a - a[np.argmax(a[:, 1])], axis=1) / (0.3 * np.ptp(a, axis=0).max()), 0, None)
+    ball_b = ball[pair["truth_ba"]]
+    points = np.hstack([points[:, :60], (1 + 4 * ball[:, None]) * points[:, 60:]])
+    queried = np.hstack([queried[:, :60], (1 + 4 * ball_b[:, None]) * queried[:, 60:]])
+    rng = np.random.default_rng(0)
+    rows = np.union1d(rng.choice(np.flatnonzero(ball_b > 0), 600, replace=False), rng.choice(len(queried), 600,
+                                                                                           replace=False))
+    index = pair["index_a"]
+    assert index.top(len(rows), sharp=True) == 0 < index.top(len(rows))
+    exact = nearest_neighbors(points, queried[rows])
+    found = nearest_vertices(points, queried[rows], index, sharp=True)
+    inside = ball_b[rows] > 0
+    assert (found[inside] == exact[inside]).mean() >= 0.995 and (found == exact).mean() >= 0.995
+
+
 @pytest.mark.parametrize("m", [0, 100, 1500, 20000])
 def test_an_index_without_grid_cells_is_searched_at_its_top_level(pair, m, monkeypatch):
     """A mesh of at most FINE_RATIO x QUERIES_PER_CELL vertices a sample (here 20k at 1500) never descends: the
