@@ -56,8 +56,8 @@ def subdivided(shape):
 def score(col, result, scoring_reference, roi_rows, every, method, snap=None):
     """{stage: {"all", "roi"}}: mean over instances of the geodesic error on scoring_reference (V, F) / sqrt(area)
     of vertex_map(i, 0, stage) at the truth rows; roi_rows (N_0,) bool: the reference vertices whose rows count
-    as ROI rows. snap: optional n; then (errors, snapped errors), the second with each image moved to the nearest
-    of the reference's first n vertices (its original ones). Every (truth, image) pair of every stage, snapped
+    as ROI rows. Returned as {"plain": errors}, with snap (optional n) also "snapped": each image moved to the
+    nearest of the reference's first n vertices (its original ones). Every (truth, image) pair of every stage, snapped
     ones included, goes to the geodesic solver at once, so that each truth vertex is solved once (its row cache
     holds 400 rows of an 80k-vertex mesh)."""
     V0, F0 = scoring_reference
@@ -84,9 +84,8 @@ def score(col, result, scoring_reference, roi_rows, every, method, snap=None):
         out[variant][stage]["all"].append(float(d.mean()))
         if inside.any():
             out[variant][stage]["roi"].append(float(d[inside].mean()))
-    means = [{stage: {c: float(np.mean(v)) if v else None for c, v in columns.items()}
-              for stage, columns in out[variant].items()} for variant in variants]
-    return means[0] if snap is None else tuple(means)
+    return {variant: {stage: {c: float(np.mean(v)) if v else None for c, v in columns.items()}
+                      for stage, columns in out[variant].items()} for variant in variants}
 
 
 def run(col, every, method):
@@ -116,11 +115,9 @@ def run(col, every, method):
         errors = score(variant, result, scoring_reference, roi_rows, every, method, snap)
         timings = {k: float(v) for k, v in result.diagnostics["timings"].items()}
         failed = {col.names[i]: reason for i, reason in result.failed.items()}
-        record[name] = {"wall": wall, "timings": timings, "failed": failed}
-        if snap is None:
-            record[name]["errors"] = errors
-        else:
-            record[name]["errors"], record[name]["errors_snapped"] = errors
+        record[name] = {"wall": wall, "timings": timings, "errors": errors["plain"], "failed": failed}
+        if "snapped" in errors:
+            record[name]["errors_snapped"] = errors["snapped"]
         print(f"{name}: {wall:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + ")", flush=True)
         for shape, reason in failed.items():
             print(f"  not refined: {shape}: {reason}", flush=True)

@@ -82,12 +82,12 @@ class SearchIndex:
     def top(self, n_queries: int, sharp: bool = False) -> int:
         """Position of the coarsest farthest-point level with at least n_queries / QUERIES_PER_CELL cells, else of
         the finest; always of the finest for a ``sharp`` embedding (see nearest_vertices: the search starts there
-        and may still descend to the grid cells). On a dense mesh's index
-        (a grid level below) moved where the search descends from it: to the first of at least TOP_CELLS cells if
-        it has fewer (a coarser level's nearest sample is no guide to the finer cells: on a 20k mesh, 75 cells put
-        0.1 % of a dense map's answers beyond a ring of the exhaustive ones), and from the finest to the next
-        coarser (of at least TOP_CELLS) where the search would descend from there (through the finest at ~80
-        comparisons a query instead of 1500, whether or not it goes on to the grid)."""
+        and may still descend to the grid cells). On a dense mesh's index (a grid level below) moved where the
+        search descends from it: to the first of at least TOP_CELLS cells if it has fewer (a coarser level's
+        nearest sample is no guide to the finer cells: on a 20k mesh, 75 cells put 0.1 % of a dense map's answers
+        beyond a ring of the exhaustive ones), and from the finest to the next coarser (of at least TOP_CELLS)
+        where the search would descend from there (through the finest at ~80 comparisons a query instead of 1500,
+        whether or not it goes on to the grid)."""
         sampled = [a for a, level in enumerate(self.levels) if not level.grid]
         if sharp:
             return sampled[0]

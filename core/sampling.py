@@ -21,6 +21,7 @@ def farthest_point_sampling(points: np.ndarray, n_samples: int, *, seed: int = 0
     points = np.asarray(points, dtype=np.float64)
     cols = [np.ascontiguousarray(c) for c in points.T]
     tree = None
+    ball = n >= BALL_POINTS and bool(np.isfinite(points).all())  # a KD-tree refuses non-finite points
     chosen = np.empty(n_samples, dtype=np.int64)
     chosen[0] = np.random.default_rng(seed).integers(n)
     dist = _squared_distance(cols, chosen[0])
@@ -29,7 +30,7 @@ def farthest_point_sampling(points: np.ndarray, n_samples: int, *, seed: int = 0
         chosen[i] = c
         if tree is None:
             nearer = _squared_distance(cols, c)
-            if n >= BALL_POINTS and np.count_nonzero(nearer < dist) < n // 16 and np.isfinite(points).all():
+            if ball and np.count_nonzero(nearer < dist) < n // 16:
                 tree = cKDTree(points)
             np.minimum(dist, nearer, out=dist)
             continue
