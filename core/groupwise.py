@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .cclb import CCLB, consistent_latent_basis
-from .maps import fm_from_p2p
+from .maps import fm_from_p2p, fm_from_p2p_weighted, weighted_gram
 from .network import reaching
 from .pairwise import shape_sampling
 from .recovery import nearest_vertices
@@ -114,11 +114,13 @@ def consistent_zoomout(
         # the functional map j -> i of edge (i, j) carries its weight
         weights = {(j, i): weights[(i, j)] for i, j in maps}
     rows = [evecs[i][samples[i]] for i in range(n)]
+    grams = [weighted_gram(r[:, :sizes[-1]], None) for r in rows]  # one normal matrix a shape for every size
     local_rows = None if local is None else {i: local.evecs[i][samples[i]] for i in local.evecs}
     cclb = local_cclb = Z = None
     for k in sizes:
         # the functional map j -> i is the pull-back by the vertex map i -> j (dossier §0.1)
-        fms = {(j, i): fm_from_p2p(p2p, evecs[j][:, :k], rows[i][:, :k], None) for (i, j), p2p in maps.items()}
+        fms = {(j, i): fm_from_p2p_weighted(p2p, evecs[j][:, :k], rows[i][:, :k], None, gram_2=grams[i])
+               for (i, j), p2p in maps.items()}
         cclb = consistent_latent_basis(fms, [lam[:k] for lam in evals], max(1, int(ratio * k)), weights=weights)
         # queries at the samples, images among all vertices: images restricted to samples cost pairwise
         # ZoomOut 1-60 % on some edges (bench/README.md, ZoomOut ablation)

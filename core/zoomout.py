@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .executor import tick
-from .maps import fm_from_p2p, fm_from_p2p_weighted, p2p_from_fm
+from .maps import fm_from_p2p, fm_from_p2p_weighted, p2p_from_fm, weighted_gram
 from .nn import nearest_neighbors, stacked_search
 from .recovery import SearchIndex, nearest_vertices
 
@@ -96,10 +96,11 @@ def zoomout_schedule(
         )
     sub = samples_2 is not None
     e2 = evecs_2[samples_2] if sub else evecs_2
+    gram_2 = weighted_gram(e2[:, :k_need_2], weights_2) if sub and len(sizes) > dense_sizes else None
     for step, (k1, k2) in enumerate(sizes):
         if sub and step >= dense_sizes:
             p2p_21 = p2p_from_fm(fm_12, evecs_1, e2, search_1=search_1)
-            fm_12 = fm_from_p2p_weighted(p2p_21, evecs_1[:, :k1], e2[:, :k2], weights_2)
+            fm_12 = fm_from_p2p_weighted(p2p_21, evecs_1[:, :k1], e2[:, :k2], weights_2, gram_2=gram_2)
         else:
             if step or p2p_21 is None:
                 p2p_21 = p2p_from_fm(fm_12, evecs_1, evecs_2, search_1=search_1)

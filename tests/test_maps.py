@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.maps import fm_from_p2p, fm_from_p2p_weighted, invert_p2p, p2p_from_fm
+from core.maps import fm_from_p2p, fm_from_p2p_weighted, invert_p2p, p2p_from_fm, weighted_gram
 from core.sampling import farthest_point_sampling, sample_mass
 from core.spectra import compute_spectrum
 from core.synthetic import make_shape
@@ -114,6 +114,20 @@ def test_weighted_least_squares_recovers_the_true_map_from_a_sample(iso):
     weights = np.random.default_rng(1).uniform(0.5, 2.0, 200)  # any positive weights: the fit is exact
     fm = fm_from_p2p_weighted(iso["perm"][samples], iso["evecs_1"], iso["evecs_2"][samples], weights)
     np.testing.assert_allclose(fm, np.diag(iso["signs"]), atol=1e-8)
+
+
+def test_one_gram_of_the_largest_basis_serves_every_smaller_fit(iso):
+    # ZoomOut fits one sample at growing sizes from the leading block of one normal matrix
+    samples = np.random.default_rng(2).choice(len(iso["evecs_2"]), 200, replace=False)
+    weights = np.random.default_rng(3).uniform(0.5, 2.0, 200)
+    p2p = np.random.default_rng(4).integers(0, len(iso["evecs_1"]), 200)  # a wrong map: the fit is not exact
+    rows = iso["evecs_2"][samples]
+    gram = weighted_gram(rows, weights)
+    for k1, k2 in [(10, 10), (20, 15), (K, K)]:
+        direct = fm_from_p2p_weighted(p2p, iso["evecs_1"][:, :k1], rows[:, :k2], weights)
+        assert direct.shape == (k2, k1)
+        np.testing.assert_allclose(fm_from_p2p_weighted(p2p, iso["evecs_1"][:, :k1], rows[:, :k2], weights,
+                                                        gram_2=gram), direct, atol=1e-10)
 
 
 def test_sample_cells_partition_the_mass():
