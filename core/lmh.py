@@ -22,7 +22,7 @@ import scipy.sparse.linalg as sla
 
 from .executor import tick
 from .spectra import _factor as symmetric_lu
-from .spectra import _fix_signs
+from .spectra import _fix_signs, solve_in_blocks
 
 LMH_MODES = ("relative", "absolute")
 # auto search range of mu_rel = mu / lam_K: below it locality has no effect, above it the LMH are ROI noise
@@ -123,7 +123,7 @@ def _solve(L, mass, phi, u, k_local, mu, eta, sigma, lu) -> LocalHarmonics:
         return root * lu.solve(root * x)
 
     if eta > 0 and phi.shape[1] > 0:
-        g = root[:, None] * lu.solve(root[:, None] * basis)
+        g = root[:, None] * solve_in_blocks(lu, root[:, None] * basis)
         cap = sla_dense.cho_factor(np.eye(phi.shape[1]) / eta + basis.T @ g)
 
         def op_inv(x):

@@ -101,7 +101,20 @@ def _factor(A: sp.spmatrix) -> sla.SuperLU:
 # lambda_k / lambda_m sets how much the one inverse-iteration step gains on the top pairs)
 COARSE_PER_BUDGET = 4
 COARSE_PAIRS = 1.3
-SOLVE_BLOCK = 40  # right-hand sides of the full mesh's LU solved between two progress reports
+# right-hand sides SuperLU solves at a time: its working set then stays in cache (a 200k-vertex mesh's LU: 17.6 ms a
+# right-hand side in blocks of 10, 24.5 in blocks of 40, 30.7 one at a time)
+SOLVE_BLOCK = 10
+
+
+def solve_in_blocks(lu: sla.SuperLU, rhs: np.ndarray, report: str | None = None) -> np.ndarray:
+    """(n, r) lu^-1 rhs for rhs (n, r), SOLVE_BLOCK right-hand sides at a time; ``report`` (a format of the solved
+    and the total count) is ticked after each block."""
+    out = np.empty(rhs.shape, dtype=np.float64)
+    for start in range(0, rhs.shape[1], SOLVE_BLOCK):
+        out[:, start : start + SOLVE_BLOCK] = lu.solve(np.asfortranarray(rhs[:, start : start + SOLVE_BLOCK]))
+        if report is not None:
+            tick(report.format(min(rhs.shape[1], start + SOLVE_BLOCK), rhs.shape[1]))
+    return out
 
 
 def coarse_space(L: sp.csr_matrix, vertices: np.ndarray, faces: np.ndarray, n_coarse: int) -> sp.csr_matrix:
@@ -153,12 +166,8 @@ def _solve_eigs_coarse(L: sp.csr_matrix, mass: np.ndarray, vertices: np.ndarray,
     # (L - sigma A)^-1 A X, each column rescaled by its coarse (lam - sigma) so that none dominates the Gram
     lu = _factor(L - sigma * sp.diags(mass))
     tick("factorized on the full mesh")
-    rhs = mass[:, None] * (P @ Y)
-    X = np.empty_like(rhs)
-    # in blocks, each reported: at 200k vertices the m solves take ~7 s
-    for start in range(0, m, SOLVE_BLOCK):
-        X[:, start : start + SOLVE_BLOCK] = lu.solve(np.asfortranarray(rhs[:, start : start + SOLVE_BLOCK]))
-        tick(f"refined {min(m, start + SOLVE_BLOCK)} of {m} on the full mesh")
+    # reported block by block: at 200k vertices the m solves take a few seconds
+    X = solve_in_blocks(lu, mass[:, None] * (P @ Y), "refined {} of {} on the full mesh")
     X *= evals_c - sigma
     evals, Z = sla_dense.eigh(X.T @ (L @ X), X.T @ (mass[:, None] * X), subset_by_index=[0, k - 1])
     return evals, X @ Z
