@@ -54,12 +54,13 @@ def subdivided(shape):
 
 
 def score(col, result, scoring_reference, roi_rows, every, method, snap=None):
-    """{stage: {"all", "roi"}}: mean over instances of the geodesic error on scoring_reference (V, F) / sqrt(area)
-    of vertex_map(i, 0, stage) at the truth rows; roi_rows (N_0,) bool: the reference vertices whose rows count
-    as ROI rows. Returned as {"plain": errors}, with snap (optional n) also "snapped": each image moved to the
-    nearest of the reference's first n vertices (its original ones). Every (truth, image) pair of every stage, snapped
-    ones included, goes to the geodesic solver at once, so that each truth vertex is solved once (its row cache
-    holds 400 rows of an 80k-vertex mesh)."""
+    """{stage: {"all", "roi", "roi_exact"}}: mean over instances of the geodesic error on scoring_reference (V, F) /
+    sqrt(area) of vertex_map(i, 0, stage) at the truth rows, and the share of ROI rows mapped onto their true vertex
+    (error 0); roi_rows (N_0,) bool: the reference vertices whose rows count as ROI rows. Returned as
+    {"plain": errors}, with snap (optional n) also "snapped": each image moved to the nearest of the reference's first
+    n vertices (its original ones). Every (truth, image) pair of every stage, snapped ones included, goes to the
+    geodesic solver at once, so that each truth vertex is solved once (its row cache holds 400 rows of an 80k-vertex
+    mesh)."""
     V0, F0 = scoring_reference
     sqrt_area = normalization_scale(V0, F0, "sqrt_area")
     instances = [i for i in range(1, len(col.shapes)) if i not in result.failed]
@@ -76,7 +77,7 @@ def score(col, result, scoring_reference, roi_rows, every, method, snap=None):
                 images.append(image if variant == "plain" else originals.query(V0[image])[1])
     dist = pointwise_geodesic_error(V0, F0, np.concatenate(images), np.concatenate(truths), normalize=None,
                                     method=method) / sqrt_area
-    out = {variant: {stage: {"all": [], "roi": []} for stage in STAGES} for variant in variants}
+    out = {variant: {stage: {"all": [], "roi": [], "roi_exact": []} for stage in STAGES} for variant in variants}
     start = 0
     for (variant, stage, m), truth_0 in zip(keys, truths, strict=True):
         d, inside = dist[start : start + m], roi_rows[truth_0]
@@ -84,6 +85,7 @@ def score(col, result, scoring_reference, roi_rows, every, method, snap=None):
         out[variant][stage]["all"].append(float(d.mean()))
         if inside.any():
             out[variant][stage]["roi"].append(float(d[inside].mean()))
+            out[variant][stage]["roi_exact"].append(float(np.mean(d[inside] == 0)))
     return {variant: {stage: {c: float(np.mean(v)) if v else None for c, v in columns.items()}
                       for stage, columns in out[variant].items()} for variant in variants}
 
@@ -144,6 +146,10 @@ def run(col, every, method):
             cells.append(f"{column} {coarse:.4f} -> {fine_error:.4f}" if coarse is not None and fine_error is not None
                          else f"{column} -")
         print(f"  {stage:<10}" + "   ".join(cells))
+    exact = [f"{r} " + " ".join(f"{stage} {record[r]['errors'][stage]['roi_exact']:.2f}" for stage in STAGES)
+             for r in ("unsubdivided", "subdivided") if record[r]["errors"][STAGES[0]]["roi_exact"] is not None]
+    if exact:
+        print(f"{col.key}: share of ROI truth rows mapped exactly onto their true vertex: " + "; ".join(exact))
     snapped = record["subdivided"].get("errors_snapped")
     if snapped is not None:
         print(f"{col.key}: the subdivided run's images snapped to the reference's original vertices (the unsubdivided "
