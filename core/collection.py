@@ -36,6 +36,7 @@ from .pairwise import prepare_shape, shape_sampling
 from .result import STAGES, CollectionResult
 from .roi import RoiError, band_size, faces_inside, reference_roi, shape_local_harmonics, transfer_roi
 from .settings import Settings
+from .spectra import SPECTRUM_VERSION
 from .synchronize import placed_part, synchronized_stages
 
 LAST_STAGES = ("pairwise", "groupwise", "roi")  # where refine_collection may stop
@@ -354,7 +355,7 @@ def _groupwise_key(members, names, parts, landmarks, settings: Settings) -> str:
     setting but the roi stage's (the pairwise maps follow from these)."""
     relevant = {k: v for k, v in settings.as_dict().items() if not k.startswith(_ROI_SETTINGS)}
     meshes = [x for m in members for x in (m.vertices, m.faces)]
-    return content_key(_GROUPWISE_CACHE_VERSION, *names, *meshes, parts, sorted(relevant.items()),
+    return content_key(_GROUPWISE_CACHE_VERSION, SPECTRUM_VERSION, *names, *meshes, parts, sorted(relevant.items()),
                        *(x for key in sorted(landmarks) for x in (key, *landmarks[key])))
 
 

@@ -114,7 +114,9 @@ def consistent_zoomout(
         # the functional map j -> i of edge (i, j) carries its weight
         weights = {(j, i): weights[(i, j)] for i, j in maps}
     rows = [evecs[i][samples[i]] for i in range(n)]
-    grams = [weighted_gram(r[:, :sizes[-1]], None) for r in rows]  # one normal matrix a shape for every size
+    # every size's fit on shape i's samples takes the leading block of one normal matrix: building it per edge and
+    # size was most of the fits' cost
+    grams = [weighted_gram(r[:, :max(sizes)], None) for r in rows]
     local_rows = None if local is None else {i: local.evecs[i][samples[i]] for i in local.evecs}
     cclb = local_cclb = Z = None
     for k in sizes:

@@ -36,16 +36,18 @@ def fm_from_p2p_weighted(
     weights_2 : (s2,) positive, e.g. the mass of each sample's cell (core.sampling.sample_mass), or None for
     equal weights. Returns fm_12 (k2, k1) minimising sum_q w_q |fm_12^T evecs_2[q] - evecs_1[p2p_21[q]]|^2: on
     all vertices with w = mass it is fm_from_p2p's projection, since evecs_2 is mass-orthonormal.
-    gram_2 : optional (>= k2, >= k2) weighted_gram of these rows in a basis whose first k2 columns are evecs_2, for
-    a caller fitting one sample at many sizes (ZoomOut): its leading block is this size's normal matrix, which
-    otherwise is most of the fit's cost.
+    gram_2 : optional (>= k2, >= k2) weighted_gram of the same rows with the same weights in a basis whose first k2
+    columns are evecs_2, for a caller fitting one sample at many sizes (ZoomOut): its leading block is this size's
+    normal matrix, otherwise about half of the fit's cost.
     """
     if len(p2p_21) != len(evecs_2):
         raise ValueError(f"p2p_21 has {len(p2p_21)} entries but shape 2 has {len(evecs_2)} rows")
     k2 = evecs_2.shape[1]
     if len(evecs_2) <= k2:
         raise ValueError(f"least squares on {len(evecs_2)} rows cannot determine {k2} coefficients")
-    weighted = evecs_2 if weights_2 is None else weights_2[:, None] * evecs_2
+    if gram_2 is not None and len(gram_2) < k2:
+        raise ValueError(f"gram_2 of size {len(gram_2)} cannot serve a basis of {k2} functions")
+    weighted = _weighted_rows(evecs_2, weights_2)
     normal = weighted.T @ evecs_2 if gram_2 is None else gram_2[:k2, :k2]
     return np.linalg.solve(normal, weighted.T @ evecs_1[p2p_21])
 
@@ -53,8 +55,11 @@ def fm_from_p2p_weighted(
 def weighted_gram(evecs_2: np.ndarray, weights_2: np.ndarray | None) -> np.ndarray:
     """(k2, k2) evecs_2^T W evecs_2 of sampled rows evecs_2 (s2, k2) with weights_2 (s2,) (None: W = I), the normal
     matrix of fm_from_p2p_weighted at every size up to k2 (gram_2)."""
-    weighted = evecs_2 if weights_2 is None else weights_2[:, None] * evecs_2
-    return weighted.T @ evecs_2
+    return _weighted_rows(evecs_2, weights_2).T @ evecs_2
+
+
+def _weighted_rows(evecs_2: np.ndarray, weights_2: np.ndarray | None) -> np.ndarray:
+    return evecs_2 if weights_2 is None else weights_2[:, None] * evecs_2
 
 
 def p2p_from_fm(fm_12: np.ndarray, evecs_1: np.ndarray, evecs_2: np.ndarray, *, adjoint: bool = False,

@@ -23,7 +23,7 @@ from .mesh import MeshReport, p2p_from_user
 from .pairwise import PairMaps, PreparedShape, Sampling, match_prepared, prepare_full_shape
 from .partial import bidirectional_partial_zoomout, covered_vertices, extrinsic_with_settings, match_partial
 from .settings import Settings
-from .spectra import Spectrum
+from .spectra import SPECTRUM_VERSION, Spectrum
 from .zoomout import zoomout
 
 # what a failing pair raises (bad geometry for the chain, a degenerate part, a solver breakdown): the pair is
@@ -254,8 +254,9 @@ _EDGE_CACHE_VERSION = "pairwise-edge-2"  # 2: the pair's diagnostics are kept
 
 def _edge_key(member_a: Member, member_b: Member, partial: bool, settings: Settings, start, extra: tuple) -> str:
     relevant = {k: v for k, v in settings.as_dict().items() if not k.startswith(_LATER_SETTINGS)}
-    return content_key(_EDGE_CACHE_VERSION, member_a.name, member_a.vertices, member_a.faces, member_b.name,
-                       member_b.vertices, member_b.faces, partial, sorted(relevant.items()), start, *extra)
+    return content_key(_EDGE_CACHE_VERSION, SPECTRUM_VERSION, member_a.name, member_a.vertices, member_a.faces,
+                       member_b.name, member_b.vertices, member_b.faces, partial, sorted(relevant.items()), start,
+                       *extra)
 
 
 def _pair_arrays(pm: PairMaps) -> dict:

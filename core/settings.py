@@ -304,6 +304,9 @@ class Settings:
         for name in ("partial_geodesic_anchors", "zoomout_dense_sizes", "spectrum_budget", "search_budget"):
             if getattr(self, name) < 0:
                 raise ValueError(f"Settings.{name} must be >= 0, got {getattr(self, name)}")
+        if not (np.isfinite(self.eigsh_sigma) and self.eigsh_sigma < 0):
+            raise ValueError(f"Settings.eigsh_sigma must be negative (the Laplacian is singular), got "
+                             f"{self.eigsh_sigma}")
         if self.shot_max_neighbors != 0 and self.shot_max_neighbors < 50:
             raise ValueError(f"Settings.shot_max_neighbors must be 0 (every vertex) or >= 50, got "
                              f"{self.shot_max_neighbors}")

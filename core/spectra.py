@@ -205,7 +205,9 @@ def _solve_eigs(L: sp.csr_matrix, mass: np.ndarray, k: int, sigma: float, name: 
 DEFAULT_BUDGET = 40_000
 _CACHE: OrderedDict[str, Spectrum] = OrderedDict()
 _CACHE_SIZE = 32
-_VERSION = "spectra-2"  # bumped when the solver changes, so no cache mixes the two
+# bumped when the solver changes; the caches of results in a spectral basis (pairwise edges, the groupwise
+# stage) key on it too, so that none mixes two solvers' eigenvectors (near-repeated eigenvalues may rotate)
+SPECTRUM_VERSION = "spectra-2"
 _DISK_CACHE: DiskCache | None = None
 
 
@@ -237,7 +239,7 @@ def _disk_store(key: str, spec: Spectrum) -> None:
 
 
 def _key(vertices: np.ndarray, faces: np.ndarray | None, kind: str, sigma: float, coarse: int) -> str:
-    h = hashlib.sha1(_VERSION.encode())
+    h = hashlib.sha1(SPECTRUM_VERSION.encode())
     h.update(np.ascontiguousarray(vertices).tobytes())
     if faces is not None and kind == "mesh":
         h.update(np.ascontiguousarray(faces).tobytes())
@@ -261,12 +263,15 @@ def compute_spectrum(
     """K smallest eigenpairs of the robust Laplacian of the unit-area copy of a mesh.
 
     vertices : (N, 3), faces : (F, 3); k : number of eigenpairs (k < N).
-    sigma is the shift of shift-invert in unit-area units (slightly negative: L is singular).
+    sigma is the shift of shift-invert in unit-area units (< 0, slightly: L is singular).
     budget : a mesh Laplacian of more vertices than this is solved on a coarse space of budget / 4 aggregates
     refined on the full mesh (module docstring; eigenvalues within 1e-3 of the exact ones); 0: always exact.
     A cached spectrum with at least k pairs for the same geometry and operator is returned truncated.
     """
     V, F = validate_mesh(vertices, faces, name)
+    if not (np.isfinite(sigma) and sigma < 0):
+        # the LUs of L - sigma A run without pivoting (_factor), sound only while that matrix is positive definite
+        raise ValueError(f"{name}: the shift sigma must be negative (L is singular), got {sigma}")
     if not 1 <= k < len(V):
         raise MeshError(f"{name}: cannot compute {k} eigenpairs on a mesh of {len(V)} vertices (need k < N)")
     coarse = budget // COARSE_PER_BUDGET if laplacian_kind == "mesh" and 0 < budget < len(V) else 0

@@ -11,6 +11,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 from scipy.spatial.transform import Rotation
 
+from core import Settings
 from core.mesh import MeshError, face_areas
 from core.spectra import clear_cache, compute_spectrum, laplacian, set_disk_cache
 from core.synthetic import make_shape
@@ -224,6 +225,15 @@ def test_point_cloud_laplacian_option(shape, spec):
 def test_unknown_laplacian_kind_is_rejected(shape):
     with pytest.raises(ValueError, match="laplacian must be one of"):
         compute_spectrum(*shape, K, laplacian_kind="cotan", cache=False)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1e-3, np.nan])
+def test_a_shift_that_is_not_negative_is_rejected(shape, sigma):
+    # the LUs of L - sigma A pivot on the diagonal only, sound while that matrix is positive definite
+    with pytest.raises(ValueError, match="plate: the shift sigma must be negative"):
+        compute_spectrum(*shape, K, sigma=sigma, name="plate", cache=False)
+    with pytest.raises(ValueError, match="Settings.eigsh_sigma must be negative"):
+        Settings(eigsh_sigma=sigma)
 
 
 @pytest.mark.parametrize("k", [0, -3, 700, 701])

@@ -8,7 +8,7 @@ import pytest
 from test_maps import assert_same_up_to_near_ties, permuted_copy, sign_flips
 
 from core.evaluate import mean_geodesic_error
-from core.maps import fm_from_p2p, p2p_from_fm
+from core.maps import fm_from_p2p, fm_from_p2p_weighted, p2p_from_fm
 from core.sampling import farthest_point_sampling, sample_mass
 from core.spectra import compute_spectrum
 from core.synthetic import make_pair, make_shape
@@ -140,6 +140,21 @@ def test_dense_sizes_run_as_dense_zoomout(pair):
     fm_none, _ = zoomout(pair["fm_ab"], sa.evecs, sb.evecs, sb.mass, k_final=K, step=3, samples_2=samples,
                          weights_2=weights)
     assert not np.allclose(fm_none, fm_dense)
+
+
+@pytest.mark.parametrize("weighted", [True, False])
+def test_sampled_iterations_are_the_plain_loop_of_sampled_fits(pair, weighted):
+    # the schedule fits every size from one normal matrix of the samples: the same maps as a fit built at each size
+    b, sa, sb = pair["b"], pair["sa"], pair["sb"]
+    samples = farthest_point_sampling(b.vertices, 300)
+    weights = sample_mass(b.vertices, sb.mass, samples) if weighted else None
+    fm, _ = zoomout(pair["fm_ab"], sa.evecs, sb.evecs, sb.mass, k_final=K, step=3, samples_2=samples,
+                    weights_2=weights, dense=None)
+    rows_b, plain = sb.evecs[samples], pair["fm_ab"]
+    for k in list(range(9, K, 3)) + [K]:
+        p2p_ba = p2p_from_fm(plain, sa.evecs, rows_b)
+        plain = fm_from_p2p_weighted(p2p_ba, sa.evecs[:, :k], rows_b[:, :k], weights)
+    np.testing.assert_allclose(fm, plain, atol=1e-10)
 
 
 def test_zoomout_improves_a_coarse_map_on_a_deformed_pair(pair):
