@@ -25,6 +25,7 @@ from .spectra import _factor as symmetric_lu
 from .spectra import _fix_signs, solve_in_blocks
 
 LMH_MODES = ("relative", "absolute")
+SOLVES_PER_TICK = 20
 # auto search range of mu_rel = mu / lam_K: below it locality has no effect, above it the LMH are ROI noise
 MU_REL_RANGE = (0.1, 1e6)
 
@@ -119,11 +120,17 @@ def _solve(L, mass, phi, u, k_local, mu, eta, sigma, lu) -> LocalHarmonics:
     root = np.sqrt(mass)
     basis = root[:, None] * phi
 
+    solves = [0]
+
     def s_inv(x):
+        # reported every SOLVES_PER_TICK solves: at 200k vertices the eigensolve's ~80 solves take ~5 s
+        solves[0] += 1
+        if solves[0] % SOLVES_PER_TICK == 0:
+            tick(f"localized harmonics, {solves[0]} solves")
         return root * lu.solve(root * x)
 
     if eta > 0 and phi.shape[1] > 0:
-        g = root[:, None] * solve_in_blocks(lu, root[:, None] * basis)
+        g = root[:, None] * solve_in_blocks(lu, root[:, None] * basis, "localized harmonics, Woodbury block {} of {}")
         cap = sla_dense.cho_factor(np.eye(phi.shape[1]) / eta + basis.T @ g)
 
         def op_inv(x):
