@@ -120,13 +120,14 @@ def _solve(L, mass, phi, u, k_local, mu, eta, sigma, lu) -> LocalHarmonics:
     root = np.sqrt(mass)
     basis = root[:, None] * phi
 
-    solves = [0]
+    solves = 0
 
     def s_inv(x):
         # reported every SOLVES_PER_TICK solves: at 200k vertices the eigensolve's ~80 solves take ~5 s
-        solves[0] += 1
-        if solves[0] % SOLVES_PER_TICK == 0:
-            tick(f"localized harmonics, {solves[0]} solves")
+        nonlocal solves
+        solves += 1
+        if solves % SOLVES_PER_TICK == 0:
+            tick(f"localized harmonics, {solves} solves")
         return root * lu.solve(root * x)
 
     if eta > 0 and phi.shape[1] > 0:
