@@ -71,7 +71,11 @@ def orientation_operators(vertices: np.ndarray, faces: np.ndarray, descr: np.nda
     grad_phi = (G @ evecs).reshape(3, n_faces, -1).transpose(1, 0, 2)  # (F, 3, k)
     grad_f = (G @ descr).reshape(3, n_faces, -1).transpose(1, 0, 2)  # (F, 3, p)
     rot = np.cross(normals[:, :, None], grad_f, axis=1)  # n x grad f, (F, 3, p)
-    corner_sum = evecs[faces].sum(axis=1) * (areas / 3.0)[:, None]  # (F, k)
+    # (F, k) (|t|/3) sum_{v in t} phi(v) as one sparse product: evecs[faces] built an (F, 3, k) array first, 1.4 s of
+    # 5.2 at 200k vertices
+    corners = sp.csr_matrix((np.repeat(areas / 3.0, 3), np.asarray(faces).ravel(), np.arange(0, 3 * n_faces + 1, 3)),
+                            shape=(n_faces, len(vertices)))
+    corner_sum = corners @ evecs
     out = sum(
         np.tensordot(corner_sum[s], np.matmul(rot[s].transpose(0, 2, 1), grad_phi[s]), axes=(0, 0))
         for s in _chunks(n_faces)

@@ -56,8 +56,16 @@ def stacked_search(blocks: list, weights: list) -> tuple[np.ndarray, np.ndarray]
     sum_t w_t |a_t - q|^2 = sum_t w_t |a_t|^2 - 2 q . sum_t w_t a_t + |q|^2 sum_t w_t, and the last term is the
     same for every point, the nearest point is the one minimising sq_norms - 2 q . points.
     """
-    points = sum(w * a for w, a in zip(weights, blocks, strict=True))
-    sq_norms = sum(w * np.einsum("nd,nd->n", a, a) for w, a in zip(weights, blocks, strict=True))
+    if len(blocks) != len(weights) or not blocks:
+        raise ValueError(f"stacked_search: {len(blocks)} blocks and {len(weights)} weights (one each, at least one)")
+    # accumulated in place: a sum() of the weighted blocks allocated four (n, d) arrays, on a 200k-vertex pair 0.2 s
+    # of every dense bijective recovery
+    points = weights[0] * blocks[0]
+    sq_norms = weights[0] * np.einsum("nd,nd->n", blocks[0], blocks[0])
+    scratch = np.empty_like(points)
+    for w, a in zip(weights[1:], blocks[1:], strict=True):
+        points += np.multiply(a, w, out=scratch)
+        sq_norms += w * np.einsum("nd,nd->n", a, a)
     return points, sq_norms
 
 
