@@ -13,7 +13,8 @@ all-vertex and ROI errors (truth rows whose reference vertex lies in the unsubdi
 groupwise and roi stages, mean over instances. Where the reference itself is subdivided (the cats) also the
 subdivided run's errors with each image moved to the nearest original reference vertex: the unsubdivided run's
 images can only be original vertices, so a truth row scores 0 there for any image within about half an original
-edge, which the subdivided run's images (16 times denser) do not get.
+edge, which the subdivided run's images (16 times denser) do not get; and the truth's own rounding floor
+(`rounding_floor`: what a map exact at every true point scores against the vertex truth there).
 Targets: the subdivided run's errors <= 1.05 x the unsubdivided run's (each stage, all and ROI); a subdivided
 PFARM subject refined (spectra and the roi stage's maps included) in < 2 min. Printed, not asserted.
 
@@ -90,6 +91,26 @@ def score(col, result, scoring_reference, roi_rows, every, method, snap=None):
                       for stage, columns in out[variant].items()} for variant in variants}
 
 
+def rounding_floor(vertices, faces, roi_faces, samples=200_000, seed=0):
+    """{"all", "roi"}: the mean distance / sqrt(area) from area-uniform random points of the mesh (vertices (N, 3),
+    faces (F, 3); of its faces roi_faces for "roi") to their nearest vertex. The `.vts` truth rounds each true image
+    to a vertex of the unsubdivided reference, so a map that hits every true point on a much denser reference still
+    scores about this against it, where the unsubdivided run scores 0 whenever it rounds the same way."""
+    rng = np.random.default_rng(seed)
+    tree, sqrt_area = cKDTree(vertices), normalization_scale(vertices, faces, "sqrt_area")
+    out = {}
+    for key, chosen in (("all", faces), ("roi", faces[roi_faces])):
+        corners = vertices[chosen]
+        areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+        picked = corners[rng.choice(len(chosen), samples, p=areas / areas.sum())]
+        u, v = rng.random((2, samples))
+        flip = u + v > 1
+        u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+        points = picked[:, 0] + u[:, None] * (picked[:, 1] - picked[:, 0]) + v[:, None] * (picked[:, 2] - picked[:, 0])
+        out[key] = float(tree.query(points)[0].mean() / sqrt_area)
+    return out
+
+
 def run(col, every, method):
     """Both runs of one collection; its JSON record."""
     load_start = os.getloadavg()
@@ -152,6 +173,10 @@ def run(col, every, method):
         print(f"{col.key}: share of ROI truth rows mapped exactly onto their true vertex: " + "; ".join(exact))
     snapped = record["subdivided"].get("errors_snapped")
     if snapped is not None:
+        record["rounding_floor"] = floor = rounding_floor(V0, F0, roi_faces)
+        print(f"{col.key}: the truth's own rounding (a surface point's mean distance to its nearest original reference "
+              f"vertex / sqrt(area)): all {floor['all']:.5f}, ROI {floor['roi']:.5f}; what a map exact at every true "
+              f"point scores against the vertex truth on the subdivided reference, not a target")
         print(f"{col.key}: the subdivided run's images snapped to the reference's original vertices (the unsubdivided "
               f"run's image set), not a target")
         for stage in STAGES:
