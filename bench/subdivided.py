@@ -36,6 +36,7 @@ sys.path.insert(0, str(REPO_ROOT))
 
 from bench.collection import load_cats, load_pfarm, run_ours  # noqa: E402
 from core.evaluate import normalization_scale, pointwise_geodesic_error  # noqa: E402
+from core.mesh import face_areas  # noqa: E402
 from core.synthetic import ball_roi_faces, midpoint_subdivide  # noqa: E402
 
 MIN_VERTICES = 25_000
@@ -100,9 +101,8 @@ def rounding_floor(vertices, faces, roi_faces, samples=200_000, seed=0):
     tree, sqrt_area = cKDTree(vertices), normalization_scale(vertices, faces, "sqrt_area")
     out = {}
     for key, chosen in (("all", faces), ("roi", faces[roi_faces])):
-        corners = vertices[chosen]
-        areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-        picked = corners[rng.choice(len(chosen), samples, p=areas / areas.sum())]
+        areas = face_areas(vertices, chosen)
+        picked = vertices[chosen[rng.choice(len(chosen), samples, p=areas / areas.sum())]]
         u, v = rng.random((2, samples))
         flip = u + v > 1
         u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
